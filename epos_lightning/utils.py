@@ -1,0 +1,104 @@
+"""Small helpers every stage shares: argument checks that name what was wrong, and atomic file writes.
+
+Written by hand: the checks mirror kornia's KORNIA_CHECK_SHAPE but raise ``ValueError`` naming the argument and
+cannot be switched off; atomic writes (temporary file in the target folder, then ``os.replace``) guarantee that a
+failing writer never leaves a half-written file behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+
+
+def check_shape(x: torch.Tensor, name: str, shape: str) -> dict[str, int]:
+    """Check that tensor ``x`` has the shape described by ``shape`` and return the named sizes.
+
+    ``shape`` is a space-separated list of dimension names or integers, e.g. ``"B N 3"``; a leading ``"*"`` allows
+    any number of leading dimensions. Named dimensions must be consistent within the call.
+
+    Raises:
+        ValueError: naming ``name``, the expected and the actual shape.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor of shape ({shape}), got {type(x).__name__}")
+    dims = shape.split()
+    star = bool(dims) and dims[0] == "*"
+    if star:
+        dims = dims[1:]
+    actual = tuple(x.shape)
+    if (len(actual) < len(dims)) if star else (len(actual) != len(dims)):
+        raise ValueError(f"{name}: expected shape ({shape}), got {actual}")
+    sizes: dict[str, int] = {}
+    for d, a in zip(dims, actual[len(actual) - len(dims):]):
+        if d.lstrip("-").isdigit():
+            if int(d) != a:
+                raise ValueError(f"{name}: expected shape ({shape}), got {actual}")
+        elif d in sizes and sizes[d] != a:
+            raise ValueError(f"{name}: expected shape ({shape}) with consistent {d}, got {actual}")
+        else:
+            sizes[d] = a
+    return sizes
+
+
+def check_intrinsics(K: torch.Tensor, name: str = "K") -> None:
+    """Check a (..., 3, 3) pinhole matrix: finite, positive focal lengths, last row (0, 0, 1)."""
+    check_shape(K, name, "* 3 3")
+    if not torch.isfinite(K).all():
+        raise ValueError(f"{name}: intrinsics contain NaN or inf")
+    if (K[..., 0, 0] <= 0).any() or (K[..., 1, 1] <= 0).any():
+        raise ValueError(f"{name}: focal lengths must be positive, got fx={K[..., 0, 0].tolist()}, "
+                         f"fy={K[..., 1, 1].tolist()}")
+    last = torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype, device=K.device)
+    if not torch.allclose(K[..., 2, :], last.expand_as(K[..., 2, :])):
+        raise ValueError(f"{name}: last row must be (0, 0, 1), got {K[..., 2, :].tolist()}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically, on error it is removed.
+
+    Usage::
+
+        with atomic_path("out.png") as tmp:
+            image.save(tmp, format="PNG")
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (UTF-8)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
+    """Write ``obj`` as JSON to ``path`` atomically."""
+    write_text_atomic(path, json.dumps(obj, indent=indent))
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Read a JSON file; a missing or malformed file raises ``ValueError`` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: malformed JSON ({e.msg} at line {e.lineno}, column {e.colno})") from e
