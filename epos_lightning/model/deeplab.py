@@ -1,0 +1,379 @@
+"""The EPOS dense-prediction network: DeepLabv3+ on torchvision backbones with the three EPOS heads.
+
+The network maps an RGB image in [0, 1] to, at stride 4, object logits (m+1 channels, 0 = background), fragment
+logits (m, n) and fragment coordinates (m, n, 3) (paper Sec. 3.2, "Dense Prediction"). torchvision provides the
+backbones (ResNet-50/101 at output stride 8 through ``replace_stride_with_dilation``, MobileNetV3-Large with
+``dilated=True`` at output stride 16) and the ASPP module. Written by hand because no library has them: the
+DeepLabv3+ decoder on the stride-4 low-level features, the EPOS heads and their channel layout, the *sparse* head
+evaluation that computes fragment and coordinate outputs only for chosen (pixel, object) pairs by gathering the
+1x1 head weights of those objects (so memory does not grow with the number of objects), frozen batch-norm
+statistics with trainable affine parameters (the paper's setting, which is not ``FrozenBatchNorm2d``), freezing of
+early backbone stages, and loading backbone weights from a local file (nothing is ever downloaded).
+
+Channel layout (as the original code): fragment logit channel ``k*n + j`` is object k, fragment j; coordinate
+channel ``(k*n + j)*3 + c`` is component c of object k, fragment j.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torchvision.models import mobilenet_v3_large, resnet50, resnet101
+from torchvision.models.segmentation.deeplabv3 import ASPP
+
+from epos_lightning.utils import check_shape
+
+BackboneName = Literal["resnet50", "resnet101", "mobilenet_v3_large"]
+BACKBONES: tuple[str, ...] = ("resnet50", "resnet101", "mobilenet_v3_large")
+
+# ImageNet statistics the torchvision backbones were trained with; the input contract is RGB in [0, 1].
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# ASPP rates of DeepLab for output stride 8 (paper, "Method Parameters"); scaled by 8 / stride for other strides.
+_ASPP_RATES_OS8 = (12, 24, 36)
+
+
+@dataclass
+class EposOutput:
+    """Dense network output at stride 4 (h = H/4, w = W/4).
+
+    Attributes:
+        obj_logits: (B, m+1, h, w), channel 0 background, channel k+1 object k.
+        frag_logits: (B, m, n, h, w), softmax over n separately per object.
+        frag_coords: (B, m, n, 3, h, w), fragment coordinates (x - g) / h_frag, linear.
+    """
+
+    obj_logits: torch.Tensor
+    frag_logits: torch.Tensor
+    frag_coords: torch.Tensor
+
+
+@dataclass
+class EposSparseOutput:
+    """Network output with fragment heads evaluated only at chosen (image, object, pixel) triples.
+
+    In training the rows are the foreground pixels with their GT object (:func:`foreground_index`); at inference,
+    every (pixel, object) whose object probability exceeds tau_a (:func:`confident_index`).
+
+    Attributes:
+        obj_logits: (B, m+1, h, w), dense (it is small).
+        index: (P, 4) int64 rows ``[b, k, i, j]``: image b, object k in 0..m-1, output row i, column j.
+        frag_logits: (P, n) fragment logits of object k at that pixel.
+        frag_coords: (P, n, 3) fragment coordinates of object k at that pixel, for all n fragments.
+    """
+
+    obj_logits: torch.Tensor
+    index: torch.Tensor
+    frag_logits: torch.Tensor
+    frag_coords: torch.Tensor
+
+
+def foreground_index(obj_label: torch.Tensor, num_objects: int) -> torch.Tensor:
+    """Rows ``[b, k, i, j]`` of the foreground pixels (1 <= label <= m) with their GT object k = label - 1.
+
+    Background (0) and ignore (255, or anything above m) are excluded. Rows are in (b, i, j) raster order.
+
+    Shape:
+        - obj_label: (B, h, w) int64 -> (P, 4) int64
+    """
+    check_shape(obj_label, "obj_label", "B h w")
+    fg = (obj_label >= 1) & (obj_label <= num_objects)
+    bij = torch.nonzero(fg)
+    k = obj_label[bij[:, 0], bij[:, 1], bij[:, 2]] - 1
+    return torch.stack([bij[:, 0], k, bij[:, 1], bij[:, 2]], dim=1)
+
+
+def confident_index(obj_logits: torch.Tensor, tau_a: float = 0.1) -> torch.Tensor:
+    """Rows ``[b, k, i, j]`` of every (pixel, object) with softmax probability of object k above ``tau_a``.
+
+    A pixel can appear for several objects (the paper's per-object threshold, not an argmax). Rows are in
+    (b, k, i, j) order.
+
+    Shape:
+        - obj_logits: (B, m+1, h, w) -> (P, 4) int64
+    """
+    check_shape(obj_logits, "obj_logits", "B C h w")
+    prob = torch.softmax(obj_logits, dim=1)[:, 1:]
+    return torch.nonzero(prob > tau_a)
+
+
+def gather_dense(output: EposOutput, index: torch.Tensor) -> EposSparseOutput:
+    """Slice a dense output at the rows of ``index`` (the reference the sparse heads are tested against).
+
+    Shape:
+        - index: (P, 4) -> EposSparseOutput with frag_logits (P, n), frag_coords (P, n, 3)
+    """
+    check_shape(index, "index", "P 4")
+    b, k, i, j = index.unbind(1)
+    return EposSparseOutput(
+        obj_logits=output.obj_logits,
+        index=index,
+        frag_logits=output.frag_logits[b, k, :, i, j],
+        frag_coords=output.frag_coords[b, k, :, :, i, j],
+    )
+
+
+class _Backbone(nn.Module):
+    """A torchvision backbone split into stages; returns the stride-4 and the encoder features."""
+
+    def __init__(self, name: str, weights: str | os.PathLike | None):
+        super().__init__()
+        if name in ("resnet50", "resnet101"):
+            builder = resnet50 if name == "resnet50" else resnet101
+            net = builder(weights=None, replace_stride_with_dilation=[False, True, True])
+            if weights is not None:
+                _load_backbone_weights(net, weights)
+            self.stages = nn.ModuleList([
+                nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool),  # stride 4 (with the pool)
+                net.layer1,  # stride 4, 256 ch: the low-level feature
+                net.layer2,  # stride 8
+                net.layer3,  # stride 8 (dilated)
+                net.layer4,  # stride 8 (dilated), 2048 ch
+            ])
+            self.low_stage, self.low_channels, self.out_channels, self.output_stride = 1, 256, 2048, 8
+        elif name == "mobilenet_v3_large":
+            net = mobilenet_v3_large(weights=None, dilated=True)
+            if weights is not None:
+                _load_backbone_weights(net, weights)
+            f = net.features
+            self.stages = nn.ModuleList([
+                f[0:2],  # stride 2
+                f[2:4],  # stride 4, 24 ch: the low-level feature
+                f[4:7],  # stride 8
+                f[7:13],  # stride 16
+                f[13:],  # stride 16 (dilated), 960 ch
+            ])
+            self.low_stage, self.low_channels, self.out_channels, self.output_stride = 1, 24, 960, 16
+        else:
+            raise ValueError(f"backbone: expected one of {BACKBONES}, got {name!r}")
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        low = None
+        for s, stage in enumerate(self.stages):
+            x = stage(x)
+            if s == self.low_stage:
+                low = x
+        return low, x
+
+
+def _load_backbone_weights(net: nn.Module, path: str | os.PathLike) -> None:
+    """Load a local state dict into a torchvision backbone.
+
+    Accepts a torchvision classification checkpoint (classifier keys are ignored), a torchvision segmentation
+    checkpoint (keys under ``backbone.``), or a dict holding one of these under ``state_dict``/``model``.
+    Every backbone parameter must be found; otherwise a ``ValueError`` names the file and what is missing.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"weights: file not found: {path!r} (weights are never downloaded; pass a local file)")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+    if any(k.startswith("backbone.") for k in state):
+        state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+    own = net.state_dict()
+    # torchvision's segmentation backbones hold only the feature layers; classifier heads are not needed.
+    needed = [k for k in own if not k.startswith(("fc.", "classifier."))]
+    missing = [k for k in needed if k not in state]
+    if missing:
+        raise ValueError(f"weights: {path!r} lacks {len(missing)} backbone tensors, e.g. {missing[:3]}")
+    bad = [k for k in needed if state[k].shape != own[k].shape]
+    if bad:
+        raise ValueError(f"weights: {path!r} has tensors of the wrong shape, e.g. {bad[0]}: "
+                         f"{tuple(state[bad[0]].shape)} vs {tuple(own[bad[0]].shape)}")
+    net.load_state_dict({k: state[k] for k in needed}, strict=False)
+
+
+def _conv_bn_relu(cin: int, cout: int, k: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, padding=k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+
+
+class EposNet(nn.Module):
+    """DeepLabv3+ with the EPOS heads.
+
+    Args:
+        num_objects: m, the number of objects (object channels are m+1 with background).
+        num_fragments: n, fragments per object.
+        backbone: ``"resnet50"``, ``"resnet101"`` (output stride 8, ASPP rates 12/24/36) or
+            ``"mobilenet_v3_large"`` (dilated, output stride 16, ASPP rates 6/12/18).
+        weights: optional local file with backbone weights (see :func:`_load_backbone_weights`); never downloaded.
+        freeze_bn: keep every batch-norm layer in eval mode (running statistics frozen) while its affine
+            parameters stay trainable, as in the paper's training.
+        frozen_stages: number of backbone stages (0..5) whose parameters get no gradient; stage 0 is the stem,
+            stage 1 ends at stride 4. Their batch norms are frozen too.
+        aspp_dropout: dropout after the ASPP projection (the original: keep_prob 0.9).
+        head_init_std: std of the truncated-normal initialisation of the three 1x1 heads (the original: 0.01).
+
+    Shape:
+        - image: (B, 3, H, W) RGB in [0, 1], H and W divisible by 4 -> outputs at (H/4, W/4).
+    """
+
+    def __init__(
+        self,
+        num_objects: int,
+        num_fragments: int,
+        backbone: BackboneName = "resnet101",
+        weights: str | os.PathLike | None = None,
+        freeze_bn: bool = True,
+        frozen_stages: int = 0,
+        aspp_dropout: float = 0.1,
+        head_init_std: float = 0.01,
+    ):
+        super().__init__()
+        if not isinstance(num_objects, int) or num_objects < 1:
+            raise ValueError(f"num_objects: expected a positive integer, got {num_objects!r}")
+        if not isinstance(num_fragments, int) or num_fragments < 1:
+            raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments!r}")
+        if backbone not in BACKBONES:
+            raise ValueError(f"backbone: expected one of {BACKBONES}, got {backbone!r}")
+        if not 0 <= frozen_stages <= 5:
+            raise ValueError(f"frozen_stages: expected 0..5, got {frozen_stages!r}")
+        self.num_objects, self.num_fragments = num_objects, num_fragments
+        self.freeze_bn, self.frozen_stages = freeze_bn, frozen_stages
+
+        self.register_buffer("pixel_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.backbone = _Backbone(backbone, weights)
+        scale = 8 / self.backbone.output_stride
+        rates = tuple(max(1, round(r * scale)) for r in _ASPP_RATES_OS8)
+        self.aspp_rates = rates
+        self.aspp = ASPP(self.backbone.out_channels, rates, out_channels=256)
+        self.aspp.project[3].p = aspp_dropout
+        self.low_proj = _conv_bn_relu(self.backbone.low_channels, 48, 1)
+        self.decoder = nn.Sequential(_conv_bn_relu(256 + 48, 256, 3), _conv_bn_relu(256, 256, 3))
+
+        m, n = num_objects, num_fragments
+        self.obj_head = nn.Conv2d(256, m + 1, 1)
+        self.frag_head = nn.Conv2d(256, m * n, 1)
+        self.coord_head = nn.Conv2d(256, m * n * 3, 1)
+        for head in (self.obj_head, self.frag_head, self.coord_head):
+            nn.init.trunc_normal_(head.weight, std=head_init_std, a=-2 * head_init_std, b=2 * head_init_std)
+            nn.init.zeros_(head.bias)
+
+        for stage in self.backbone.stages[:frozen_stages]:
+            for p in stage.parameters():
+                p.requires_grad_(False)
+        self.train()
+
+    # -- modes -----------------------------------------------------------------------------------------------
+    def train(self, mode: bool = True) -> "EposNet":
+        """Set train/eval mode; frozen batch norms (all with ``freeze_bn``, else the frozen stages') stay in eval."""
+        super().train(mode)
+        if mode:
+            scope = [self] if self.freeze_bn else list(self.backbone.stages[: self.frozen_stages])
+            for module in scope:
+                for sub in module.modules():
+                    if isinstance(sub, nn.modules.batchnorm._BatchNorm):
+                        sub.eval()
+        return self
+
+    # -- trunk -----------------------------------------------------------------------------------------------
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        """Decoder features at stride 4.
+
+        Shape:
+            - image: (B, 3, H, W) in [0, 1] -> (B, 256, H/4, W/4)
+        """
+        sizes = check_shape(image, "image", "B 3 H W")
+        if sizes["H"] % 4 or sizes["W"] % 4:
+            raise ValueError(f"image: height and width must be divisible by 4, got {tuple(image.shape)}")
+        x = (image - self.pixel_mean) / self.pixel_std
+        low, high = self.backbone(x)
+        high = self.aspp(high)
+        high = F.interpolate(high, size=low.shape[-2:], mode="bilinear", align_corners=False)
+        return self.decoder(torch.cat([high, self.low_proj(low)], dim=1))
+
+    # -- heads -----------------------------------------------------------------------------------------------
+    def dense_heads(self, feats: torch.Tensor) -> EposOutput:
+        """All three heads at every pixel: 4mn + m + 1 channels.
+
+        Shape:
+            - feats: (B, 256, h, w) -> EposOutput
+        """
+        B, _, h, w = feats.shape
+        m, n = self.num_objects, self.num_fragments
+        return EposOutput(
+            obj_logits=self.obj_head(feats),
+            frag_logits=self.frag_head(feats).view(B, m, n, h, w),
+            frag_coords=self.coord_head(feats).view(B, m, n, 3, h, w),
+        )
+
+    def sparse_heads(
+        self, feats: torch.Tensor, index: torch.Tensor, obj_logits: torch.Tensor | None = None
+    ) -> EposSparseOutput:
+        """Object logits densely; fragment and coordinate heads only at the rows of ``index``.
+
+        For each object k present in ``index`` the rows of k are evaluated with the n (resp. 3n) 1x1-conv filters
+        of object k only, so memory is O(P*n), independent of m. Results equal :meth:`dense_heads` followed by
+        :func:`gather_dense` up to floating-point summation order. ``obj_logits``, if already computed from
+        ``feats``, is reused.
+
+        Shape:
+            - feats: (B, 256, h, w), index: (P, 4) rows [b, k, i, j] -> EposSparseOutput
+        """
+        check_shape(index, "index", "P 4")
+        m, n = self.num_objects, self.num_fragments
+        P, C = index.shape[0], feats.shape[1]
+        if obj_logits is None:
+            obj_logits = self.obj_head(feats)
+        b, k, i, j = index.unbind(1)
+        f = feats[b, :, i, j]  # (P, C)
+        w_frag = self.frag_head.weight.view(m, n, C)
+        b_frag = self.frag_head.bias.view(m, n)
+        w_coord = self.coord_head.weight.view(m, n * 3, C)
+        b_coord = self.coord_head.bias.view(m, n * 3)
+        if P == 0:
+            # Empty but still attached to the head parameters, so every parameter takes part in the graph
+            # (DDP without find_unused_parameters requires it) and the loss gets exact zero gradients.
+            frag = torch.addmm(b_frag[0], f, w_frag[0].t())
+            coords = torch.addmm(b_coord[0], f, w_coord[0].t()).view(0, n, 3)
+            return EposSparseOutput(obj_logits=obj_logits, index=index, frag_logits=frag, frag_coords=coords)
+        order = torch.argsort(k, stable=True)
+        objs, counts = torch.unique_consecutive(k[order], return_counts=True)
+        frag_parts, coord_parts = [], []
+        for obj, rows in zip(objs.tolist(), torch.split(order, counts.tolist())):
+            fk = f[rows]
+            frag_parts.append(torch.addmm(b_frag[obj], fk, w_frag[obj].t()))
+            coord_parts.append(torch.addmm(b_coord[obj], fk, w_coord[obj].t()))
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(P, device=order.device)
+        frag = torch.cat(frag_parts)[inverse]
+        coords = torch.cat(coord_parts)[inverse].view(P, n, 3)
+        return EposSparseOutput(obj_logits=obj_logits, index=index, frag_logits=frag, frag_coords=coords)
+
+    # -- entry points ----------------------------------------------------------------------------------------
+    def forward(self, image: torch.Tensor) -> EposOutput:
+        """Full dense output (memory grows with m; prefer :meth:`forward_train` / :meth:`forward_infer`).
+
+        Shape:
+            - image: (B, 3, H, W) -> EposOutput at (H/4, W/4)
+        """
+        return self.dense_heads(self.features(image))
+
+    def forward_train(self, image: torch.Tensor, obj_label: torch.Tensor) -> EposSparseOutput:
+        """Fragment heads only for the GT object at each foreground pixel (what the loss needs).
+
+        Shape:
+            - image: (B, 3, H, W), obj_label: (B, H/4, W/4) int64 -> EposSparseOutput
+        """
+        feats = self.features(image)
+        B, _, h, w = feats.shape
+        check_shape(obj_label, "obj_label", f"{B} {h} {w}")
+        return self.sparse_heads(feats, foreground_index(obj_label, self.num_objects))
+
+    def forward_infer(self, image: torch.Tensor, tau_a: float = 0.1) -> EposSparseOutput:
+        """Fragment heads only for (pixel, object) pairs whose object probability exceeds ``tau_a``.
+
+        Shape:
+            - image: (B, 3, H, W) -> EposSparseOutput
+        """
+        feats = self.features(image)
+        obj_logits = self.obj_head(feats)
+        return self.sparse_heads(feats, confident_index(obj_logits, tau_a), obj_logits)

@@ -1,0 +1,81 @@
+"""Pixel-level training and validation metrics of the EPOS network, computed on the stride-4 maps.
+
+Object IoU (mean over objects present in the GT or the prediction of the batch), fragment accuracy on foreground
+pixels (argmax of the GT object's fragment logits against the GT fragment) and coordinate error on foreground
+(Euclidean distance between the GT fragment's predicted and GT coordinates, in mm when fragment sizes are known,
+since ``x = g + h * r`` gives ``|x_pred - x_gt| = h * |r_pred - r_gt|``). Written by hand: they read the sparse
+output layout of :class:`~epos_lightning.model.deeplab.EposSparseOutput`, which no metrics library knows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from epos_lightning.model.deeplab import EposSparseOutput
+from epos_lightning.model.loss import IGNORE_LABEL
+
+
+@dataclass
+class PixelMetrics:
+    """Scalar tensors, or ``None`` where undefined for the batch (no object / no foreground).
+
+    Attributes:
+        obj_iou: mean IoU over objects 1..m present in the GT or the prediction (background excluded).
+        frag_acc: fraction of foreground pixels whose argmax fragment of the GT object is the GT fragment.
+        coord_err: mean coordinate error at the GT fragment on foreground; mm if ``coord_err_mm`` else normalised.
+        coord_err_mm: whether ``coord_err`` is in millimetres.
+        pred_obj_label: (B, h, w) argmax object label (0 background).
+        pixel_coord_err: (P,) per-foreground-pixel coordinate error, same unit as ``coord_err``.
+        pred_frag: (P,) argmax fragment of the GT object at each foreground pixel.
+    """
+
+    obj_iou: torch.Tensor | None
+    frag_acc: torch.Tensor | None
+    coord_err: torch.Tensor | None
+    coord_err_mm: bool
+    pred_obj_label: torch.Tensor
+    pixel_coord_err: torch.Tensor
+    pred_frag: torch.Tensor
+
+
+@torch.no_grad()
+def pixel_metrics(
+    output: EposSparseOutput,
+    obj_label: torch.Tensor,
+    frag_label: torch.Tensor,
+    frag_coords: torch.Tensor,
+    fragment_sizes_mm: torch.Tensor | None = None,
+    ignore_index: int = IGNORE_LABEL,
+) -> PixelMetrics:
+    """Pixel metrics of a training-path output (``output.index`` = foreground pixels with their GT object).
+
+    Shape:
+        - obj_label, frag_label: (B, h, w); frag_coords: (B, h, w, 3); fragment_sizes_mm: (m, n) or None
+    """
+    m = output.obj_logits.shape[1] - 1
+    pred = output.obj_logits.argmax(dim=1)
+    valid = obj_label != ignore_index
+    gt_v, pred_v = obj_label[valid], pred[valid]
+    conf = torch.bincount(gt_v * (m + 1) + pred_v, minlength=(m + 1) ** 2).view(m + 1, m + 1)[1:, 1:].double()
+    inter = conf.diagonal()
+    gt_count = torch.bincount(gt_v, minlength=m + 1)[1:].double()
+    pred_count = torch.bincount(pred_v, minlength=m + 1)[1:].double()
+    union = gt_count + pred_count - inter
+    present = union > 0
+    obj_iou = (inter[present] / union[present]).mean().float() if bool(present.any()) else None
+
+    b, k, i, j = output.index.unbind(1)
+    P = output.index.shape[0]
+    gt_frag = frag_label[b, i, j]
+    pred_frag = output.frag_logits.argmax(dim=1)
+    rows = torch.arange(P, device=gt_frag.device)
+    err = (output.frag_coords[rows, gt_frag] - frag_coords[b, i, j]).norm(dim=1)
+    coord_err_mm = fragment_sizes_mm is not None
+    if coord_err_mm:
+        err = err * fragment_sizes_mm.to(err)[k, gt_frag]
+    frag_acc = (pred_frag == gt_frag).float().mean() if P else None
+    coord_err = err.mean() if P else None
+    return PixelMetrics(obj_iou=obj_iou, frag_acc=frag_acc, coord_err=coord_err, coord_err_mm=coord_err_mm,
+                        pred_obj_label=pred, pixel_coord_err=err, pred_frag=pred_frag)
