@@ -1,0 +1,145 @@
+"""Batched Levenberg-Marquardt refinement of the reprojection error over SO(3) x R^3, on torch tensors.
+
+Written by hand; kornia supplies the Rodrigues map (``axis_angle_to_rotation_matrix``). Each pose of a batch is
+refined on its own weighted correspondences (weight 0 masks a correspondence out), with a left-multiplied
+rotation increment ``R <- exp([w]x) R``, ``t <- t + dt``, the damping adapted per pose (a step is kept only when it
+lowers that pose's cost), optionally with Huber weights re-computed at every iteration (IRLS).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+from epos_lightning.geometry.p3p import _cross
+from epos_lightning.utils import check_shape
+
+
+class RefinedPose(NamedTuple):
+    """Result of :func:`refine_pose_lm`.
+
+    Attributes:
+        R_m2c: (*, 3, 3) refined rotations.
+        t_m2c: (*, 3) refined translations.
+        cost: (*) final weighted sum of squared reprojection errors (px^2).
+    """
+
+    R_m2c: torch.Tensor
+    t_m2c: torch.Tensor
+    cost: torch.Tensor
+
+
+def _residuals(R, t, points_2d, points_3d, K):
+    X = points_3d @ R.transpose(-1, -2) + t.unsqueeze(-2)
+    z = X[..., 2]
+    zs = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9))
+    fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
+    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
+    s = K[..., 0, 1, None]
+    u = fx * X[..., 0] / zs + s * X[..., 1] / zs + cx
+    v = fy * X[..., 1] / zs + cy
+    return torch.stack([u, v], -1) - points_2d, X, zs
+
+
+def reprojection_errors(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Tensor, points_3d: torch.Tensor,
+                        K: torch.Tensor) -> torch.Tensor:
+    """Squared reprojection errors (px^2) of model points under poses; points behind the camera get +inf.
+
+    Shape:
+        - R_m2c: (*, 3, 3), t_m2c: (*, 3), points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3) -> (*, N)
+    """
+    r, X, _ = _residuals(R_m2c, t_m2c, points_2d, points_3d, K)
+    e2 = r.pow(2).sum(-1)
+    return torch.where(X[..., 2] > 0, e2, torch.full_like(e2, float("inf")))
+
+
+def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Tensor, points_3d: torch.Tensor,
+                   K: torch.Tensor, weights: torch.Tensor | None = None, iterations: int = 10,
+                   huber_px: float | None = None, damping: float = 1e-3) -> RefinedPose:
+    """Minimise ``sum_i w_i rho(|proj(R x_i + t) - u_i|)`` per pose by Levenberg-Marquardt.
+
+    Args:
+        R_m2c, t_m2c: initial poses (model to camera, mm).
+        points_2d: pixels (OpenCV centres); points_3d: model points (mm).
+        K: intrinsics per pose.
+        weights: non-negative weights per correspondence; 0 excludes it. Default all ones.
+        iterations: LM iterations (each one linear solve per pose).
+        huber_px: if given, Huber loss with this scale (IRLS); otherwise plain least squares.
+        damping: initial LM damping, relative to the mean diagonal of the normal equations.
+
+    Shape:
+        - R_m2c: (*, 3, 3), t_m2c: (*, 3), points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3),
+          weights: (*, N)
+        - output: R_m2c (*, 3, 3), t_m2c (*, 3), cost (*)
+    """
+    check_shape(R_m2c, "R_m2c", "* 3 3")
+    check_shape(t_m2c, "t_m2c", "* 3")
+    check_shape(points_2d, "points_2d", "* N 2")
+    check_shape(points_3d, "points_3d", "* N 3")
+    check_shape(K, "K", "* 3 3")
+    if points_2d.shape[:-1] != points_3d.shape[:-1]:
+        raise ValueError(f"points_2d and points_3d: expected matching (*, N), got {tuple(points_2d.shape)} and "
+                         f"{tuple(points_3d.shape)}")
+    if weights is None:
+        weights = torch.ones(points_2d.shape[:-1], dtype=points_2d.dtype, device=points_2d.device)
+    check_shape(weights, "weights", "* N")
+    dtype = R_m2c.dtype
+    R, t = R_m2c.clone(), t_m2c.clone()
+    w0 = torch.where(torch.isfinite(weights), weights, torch.zeros_like(weights)).clamp_min(0)
+    p2 = torch.nan_to_num(points_2d)
+    p3 = torch.nan_to_num(points_3d)
+    eye6 = torch.eye(6, dtype=dtype, device=R.device)
+
+    def robust_weights(r):
+        if huber_px is None:
+            return w0
+        n = r.norm(dim=-1)
+        return w0 * torch.where(n <= huber_px, torch.ones_like(n), huber_px / n.clamp_min(1e-12))
+
+    def cost_of(r, w):
+        e2 = r.pow(2).sum(-1)
+        if huber_px is None:
+            return (w0 * e2).sum(-1)
+        n = e2.sqrt()
+        rho = torch.where(n <= huber_px, e2, 2 * huber_px * n - huber_px ** 2)
+        return (w0 * rho).sum(-1)
+
+    r, X, z = _residuals(R, t, p2, p3, K)
+    cost = cost_of(r, w0)
+    lam = torch.full(cost.shape, damping, dtype=dtype, device=R.device)
+    fx, fy, s = K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 1, None]
+    for _ in range(iterations):
+        w = robust_weights(r)
+        x, y = X[..., 0], X[..., 1]
+        iz = 1.0 / z
+        # d(u, v)/d(camera point) for the pinhole model.
+        zero = torch.zeros_like(x)
+        du = torch.stack([fx * iz, s * iz, -(fx * x + s * y) * iz * iz], -1)
+        dv = torch.stack([zero, fy * iz, -fy * y * iz * iz], -1)
+        Jp = torch.stack([du, dv], -2)  # (*, N, 2, 3)
+        # Camera point P = R x + t; dP/dw = -[R x]x, dP/dt = I; a row a of d(u,v)/dP gives a^T (-[q]x) = q x a.
+        q = (X - t.unsqueeze(-2)).unsqueeze(-2).expand_as(Jp)
+        J = torch.cat([_cross(q, Jp), Jp], -1)  # (*, N, 2, 6)
+        Jw = J * w[..., None, None]
+        H = torch.einsum("...nki,...nkj->...ij", Jw, J)
+        g = torch.einsum("...nki,...nk->...i", Jw, r)
+        diag = torch.diagonal(H, dim1=-2, dim2=-1)
+        scale = diag.mean(-1).clamp_min(1e-12)
+        Hd = H + (lam * scale)[..., None, None] * eye6 + 1e-12 * eye6
+        delta = -torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1)
+        delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
+        Rn = axis_angle_to_rotation_matrix(delta[..., :3].reshape(-1, 3)).reshape(R.shape).to(dtype) @ R
+        tn = t + delta[..., 3:]
+        rn, Xn, zn = _residuals(Rn, tn, p2, p3, K)
+        cn = cost_of(rn, w0)
+        better = (cn < cost) & torch.isfinite(cn)
+        R = torch.where(better[..., None, None], Rn, R)
+        t = torch.where(better[..., None], tn, t)
+        r = torch.where(better[..., None, None], rn, r)
+        X = torch.where(better[..., None, None], Xn, X)
+        z = torch.where(better[..., None], zn, z)
+        cost = torch.where(better, cn, cost)
+        lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e9)
+    return RefinedPose(R, t, cost)

@@ -1,0 +1,69 @@
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from epos_lightning.geometry.lm import refine_pose_lm, reprojection_errors
+from pnp_helpers import K_VGA, project, random_pose
+
+
+def _batch(n_prob, n_pts, seed):
+    rng = np.random.default_rng(seed)
+    U, X, poses = [], [], []
+    for _ in range(n_prob):
+        R, t = random_pose(rng)
+        Xw = rng.uniform(-50, 50, size=(n_pts, 3))
+        U.append(project(R, t, Xw) + rng.normal(size=(n_pts, 2)))
+        X.append(Xw)
+        poses.append((R, t))
+    return np.array(U), np.array(X), poses
+
+
+def test_lm_matches_opencv_refine(device, dtype):
+    U, X, poses = _batch(20, 50, seed=7)
+    rng = np.random.default_rng(8)
+    R0, t0 = [], []
+    for R, t in poses:
+        dR, _ = cv2.Rodrigues(rng.normal(size=3) * 0.03)
+        R0.append(dR @ R)
+        t0.append(t + rng.normal(size=3) * 5)
+    R0, t0 = np.array(R0), np.array(t0)
+    kw = dict(dtype=dtype, device=device)
+    out = refine_pose_lm(torch.tensor(R0, **kw), torch.tensor(t0, **kw), torch.tensor(U, **kw), torch.tensor(X, **kw),
+                         torch.tensor(K_VGA, **kw).expand(20, 3, 3), iterations=15)
+    for i in range(20):
+        rvec, _ = cv2.Rodrigues(R0[i])
+        rvec, tvec = cv2.solvePnPRefineLM(X[i], U[i], K_VGA, None, rvec, t0[i].reshape(3, 1).copy())
+        R_cv, _ = cv2.Rodrigues(rvec)
+        tol_R, tol_t = (1e-6, 1e-3) if dtype == torch.float64 else (1e-4, 0.1)
+        np.testing.assert_allclose(out.R_m2c[i].cpu().double().numpy(), R_cv, atol=tol_R)
+        np.testing.assert_allclose(out.t_m2c[i].cpu().double().numpy(), tvec.ravel(), atol=tol_t)
+        e_cv = np.sum((project(R_cv, tvec.ravel(), X[i]) - U[i]) ** 2)
+        assert out.cost[i].item() <= e_cv * (1 + 1e-3) + 1e-3
+
+
+def test_lm_weights_and_huber_ignore_outliers(dtype):
+    U, X, poses = _batch(4, 60, seed=9)
+    U[:, :12] += 40.0
+    w = np.ones(U.shape[:2])
+    w[:, :12] = 0
+    kw = dict(dtype=dtype)
+    R0 = torch.tensor(np.array([p[0] for p in poses]), **kw)
+    t0 = torch.tensor(np.array([p[1] for p in poses]), **kw) + 3
+    K = torch.tensor(K_VGA, **kw).expand(4, 3, 3)
+    masked = refine_pose_lm(R0, t0, torch.tensor(U, **kw), torch.tensor(X, **kw), K, weights=torch.tensor(w, **kw))
+    huber = refine_pose_lm(R0, t0, torch.tensor(U, **kw), torch.tensor(X, **kw), K, huber_px=2.0, iterations=20)
+    for i, (R, t) in enumerate(poses):
+        assert np.abs(masked.R_m2c[i].double().numpy() - R).max() < 0.03
+        assert np.abs(huber.R_m2c[i].double().numpy() - R).max() < 0.04
+
+
+def test_reprojection_errors_hand_case():
+    K = torch.tensor(K_VGA)
+    R, t = torch.eye(3), torch.tensor([0.0, 0.0, 1000.0])
+    X = torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 0.0, -2000.0]])
+    u = torch.tensor([[320.0, 240.0], [320.0 + 5.724, 243.0], [0.0, 0.0]])
+    e2 = reprojection_errors(R.double(), t.double(), u, X.double(), K)
+    assert e2[0] == pytest.approx(0.0, abs=1e-9)
+    assert e2[1] == pytest.approx(9.0, abs=1e-6)
+    assert e2[2] == float("inf")  # behind the camera
