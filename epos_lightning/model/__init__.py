@@ -7,6 +7,7 @@ of objects; ``EposNet.forward`` gives the full dense output.
 
 from epos_lightning.model.deeplab import (
     BACKBONES,
+    BackboneName,
     EposNet,
     EposOutput,
     EposSparseOutput,
@@ -19,6 +20,7 @@ from epos_lightning.model.metrics import PixelMetrics, pixel_metrics
 
 __all__ = [
     "BACKBONES",
+    "BackboneName",
     "EposNet",
     "EposOutput",
     "EposSparseOutput",
