@@ -1,0 +1,273 @@
+"""Object models: meshes in millimetres, BOP ``models_info`` records and their symmetry transformations.
+
+Mesh I/O is trimesh (vertex order preserved with ``process=False``, so fragments are reproducible); the diameter is
+the largest vertex distance, found exactly on the convex hull. ``models_info.json`` reading/writing and the
+discretisation of symmetries follow the BOP toolkit's conventions (``misc.get_symmetry_transformations``): identity
+plus the discrete symmetries, each continuous axis sampled with ``ceil(pi / max_sym_disc_step)`` steps, and the
+product of both sets. Those conventions are re-implemented here because no installable library provides them.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from epos_lightning.utils import read_json, write_json_atomic
+
+#: BOP19 step for discretising continuous symmetries.
+MAX_SYM_DISC_STEP = 0.01
+
+_UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+
+
+def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
+    """Load a PLY/OBJ/STL/GLB mesh with trimesh and return it in millimetres.
+
+    The vertex order of the file is kept. Warns when the result looks like metres (diameter < 1 mm) or is absurdly
+    large (diameter > 10 m).
+
+    Raises:
+        FileNotFoundError / ValueError: naming the file, when it is missing, unreadable or has no faces.
+    """
+    path = Path(path)
+    if units not in _UNIT_TO_MM:
+        raise ValueError(f"units: expected one of {sorted(_UNIT_TO_MM)}, got {units!r}")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: mesh file not found")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many different types for corrupt files
+        raise ValueError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0:
+        raise ValueError(f"{path}: no mesh vertices found")
+    if len(mesh.faces) == 0:
+        raise ValueError(f"{path}: the mesh has no faces (a point cloud cannot be rendered)")
+    if not np.isfinite(mesh.vertices).all():
+        raise ValueError(f"{path}: the mesh has non-finite vertex coordinates")
+    if units != "mm":
+        mesh.apply_scale(_UNIT_TO_MM[units])
+    check_mesh_scale(mesh, str(path))
+    return mesh
+
+
+def check_mesh_scale(mesh: trimesh.Trimesh, name: str) -> None:
+    """Warn when a mesh that should be in millimetres looks like metres or is absurdly large."""
+    extent = float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
+    if extent < 1.0:
+        warnings.warn(f"{name}: the model is only {extent:.3g} mm across; it looks like it is in metres "
+                      f"(BOP models are in millimetres; convert with units='m')", stacklevel=3)
+    elif extent > 10000.0:
+        warnings.warn(f"{name}: the model is {extent:.3g} mm across (over 10 m); check its units", stacklevel=3)
+
+
+def mesh_diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices (mm), computed exactly on the convex hull's vertices."""
+    pts = np.asarray(vertices, dtype=np.float64)
+    if len(pts) > 64:
+        try:
+            pts = np.asarray(trimesh.convex.convex_hull(pts).vertices, dtype=np.float64)
+        except Exception:  # degenerate (flat) point sets: fall back to all points
+            pass
+    best = 0.0
+    for i in range(0, len(pts), 2048):
+        d = np.linalg.norm(pts[i:i + 2048, None, :] - pts[None, :, :], axis=-1)
+        best = max(best, float(d.max()))
+    return best
+
+
+@dataclass
+class ObjectModel:
+    """A rigid object: BOP ``obj_id``, its mesh in mm and its symmetry annotations (as BOP stores them)."""
+
+    obj_id: int
+    mesh: trimesh.Trimesh
+    symmetries_discrete: list[np.ndarray] = field(default_factory=list)  # each (4, 4), translation in mm
+    symmetries_continuous: list[dict] = field(default_factory=list)  # {"axis": (3,), "offset": (3,) mm}
+    name: str = ""
+    diameter: float | None = None
+
+    def __post_init__(self) -> None:
+        self.symmetries_discrete = [np.asarray(s, dtype=np.float64).reshape(4, 4) for s in self.symmetries_discrete]
+        self.symmetries_continuous = [
+            {"axis": [float(a) for a in s["axis"]], "offset": [float(o) for o in s["offset"]]}
+            for s in self.symmetries_continuous
+        ]
+        if self.diameter is None:
+            self.diameter = mesh_diameter(self.mesh.vertices)
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """(V, 3) float64 vertices in mm."""
+        return np.asarray(self.mesh.vertices, dtype=np.float64)
+
+    def info(self) -> dict:
+        """This object's ``models_info.json`` record."""
+        lo = self.vertices.min(0)
+        size = self.vertices.max(0) - lo
+        rec = {"diameter": float(self.diameter),
+               "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
+               "size_x": float(size[0]), "size_y": float(size[1]), "size_z": float(size[2])}
+        if self.symmetries_discrete:
+            rec["symmetries_discrete"] = [[float(x) for x in s.reshape(-1)] for s in self.symmetries_discrete]
+        if self.symmetries_continuous:
+            rec["symmetries_continuous"] = self.symmetries_continuous
+        return rec
+
+    def symmetry_transformations(self, max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> tuple[np.ndarray, np.ndarray]:
+        """Discretised symmetry set of this object; see :func:`symmetry_transformations`."""
+        return symmetry_transformations(self.info(), max_sym_disc_step)
+
+
+def _rotation_about_axis(angle: float, axis: np.ndarray) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    x, y, z = axis
+    c, s = math.cos(angle), math.sin(angle)
+    C = 1.0 - c
+    return np.array([[c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+                     [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+                     [z * x * C - y * s, z * y * C + x * s, c + z * z * C]])
+
+
+def symmetry_transformations(info: dict, max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> tuple[np.ndarray, np.ndarray]:
+    """The BOP discretised set of symmetry transformations of an object, identity included.
+
+    A transformation (R_s, t_s) maps the model onto itself: the pose (R, t) is equivalent to (R R_s, R t_s + t).
+
+    Args:
+        info: a ``models_info`` record (optional ``symmetries_discrete`` and ``symmetries_continuous``).
+        max_sym_disc_step: continuous axes are sampled with ``ceil(pi / step)`` rotations (315 for 0.01).
+
+    Shape:
+        - output: R (S, 3, 3), t (S, 3) float64, with S = |discrete + 1| * max(1, |continuous samples|).
+    """
+    disc = [(np.eye(3), np.zeros(3))]
+    for s in info.get("symmetries_discrete", []):
+        M = np.asarray(s, dtype=np.float64).reshape(4, 4)
+        disc.append((M[:3, :3], M[:3, 3]))
+    cont = []
+    for s in info.get("symmetries_continuous", []):
+        axis = np.asarray(s["axis"], dtype=np.float64)
+        offset = np.asarray(s["offset"], dtype=np.float64)
+        steps = int(math.ceil(math.pi / max_sym_disc_step))
+        for i in range(steps):
+            R = _rotation_about_axis(i * 2.0 * math.pi / steps, axis)
+            cont.append((R, -R @ offset + offset))
+    pairs = disc if not cont else [(Rc @ Rd, Rc @ td + tc) for Rd, td in disc for Rc, tc in cont]
+    return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+
+def _check_number(value, where: str, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{where}: expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{where}: expected a positive number, got {value!r}")
+    return float(value)
+
+
+def read_models_info(path: str | Path) -> dict[int, dict]:
+    """Read a BOP ``models_info.json``; keys become int ``obj_id``. Every field is validated.
+
+    Raises:
+        ValueError: naming the file, the object and the field that is missing or malformed.
+    """
+    path = Path(path)
+    raw = read_json(path)
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a JSON object keyed by obj_id")
+    out: dict[int, dict] = {}
+    for key, rec in raw.items():
+        try:
+            obj_id = int(key)
+        except ValueError:
+            raise ValueError(f"{path}: key {key!r} is not an integer obj_id") from None
+        where = f"{path}: obj_id {obj_id}"
+        if not isinstance(rec, dict):
+            raise ValueError(f"{where}: expected an object")
+        if "diameter" not in rec:
+            raise ValueError(f"{where}: field 'diameter' is missing")
+        clean = {"diameter": _check_number(rec["diameter"], f"{where}: field 'diameter'", positive=True)}
+        for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z"):
+            if k in rec:
+                clean[k] = _check_number(rec[k], f"{where}: field '{k}'")
+        if "symmetries_discrete" in rec:
+            syms = rec["symmetries_discrete"]
+            if not isinstance(syms, list):
+                raise ValueError(f"{where}: field 'symmetries_discrete' must be a list")
+            for i, s in enumerate(syms):
+                if not isinstance(s, list) or len(s) != 16:
+                    raise ValueError(f"{where}: symmetries_discrete[{i}] must be 16 numbers (a row-major 4x4)")
+                for x in s:
+                    _check_number(x, f"{where}: symmetries_discrete[{i}]")
+                R = np.asarray(s, dtype=np.float64).reshape(4, 4)[:3, :3]
+                if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+                    raise ValueError(f"{where}: symmetries_discrete[{i}] is not a proper rotation")
+            clean["symmetries_discrete"] = [[float(x) for x in s] for s in syms]
+        if "symmetries_continuous" in rec:
+            syms = rec["symmetries_continuous"]
+            if not isinstance(syms, list):
+                raise ValueError(f"{where}: field 'symmetries_continuous' must be a list")
+            for i, s in enumerate(syms):
+                if not isinstance(s, dict) or "axis" not in s or "offset" not in s:
+                    raise ValueError(f"{where}: symmetries_continuous[{i}] needs 'axis' and 'offset'")
+                for k in ("axis", "offset"):
+                    if not isinstance(s[k], list) or len(s[k]) != 3:
+                        raise ValueError(f"{where}: symmetries_continuous[{i}].{k} must be 3 numbers")
+                    for x in s[k]:
+                        _check_number(x, f"{where}: symmetries_continuous[{i}].{k}")
+                if np.linalg.norm(s["axis"]) == 0:
+                    raise ValueError(f"{where}: symmetries_continuous[{i}].axis is the zero vector")
+            clean["symmetries_continuous"] = [{"axis": [float(a) for a in s["axis"]],
+                                               "offset": [float(o) for o in s["offset"]]} for s in syms]
+        out[obj_id] = clean
+    return out
+
+
+def write_models_info(path: str | Path, infos: dict[int, dict]) -> None:
+    """Write a BOP ``models_info.json`` (keys as strings, atomically)."""
+    write_json_atomic(path, {str(k): v for k, v in sorted(infos.items())})
+
+
+def model_filename(obj_id: int) -> str:
+    """BOP model file name of ``obj_id``: ``obj_000001.ply``."""
+    return f"obj_{obj_id:06d}.ply"
+
+
+def load_models(models_dir: str | Path, obj_ids: list[int] | None = None) -> list[ObjectModel]:
+    """Load the models of a BOP ``models*/`` folder (``obj_XXXXXX.ply`` + ``models_info.json``).
+
+    Raises:
+        ValueError: when a requested obj_id is absent from models_info, or a model file is missing.
+    """
+    models_dir = Path(models_dir)
+    infos = read_models_info(models_dir / "models_info.json")
+    ids = sorted(infos) if obj_ids is None else list(obj_ids)
+    models = []
+    for obj_id in ids:
+        if obj_id not in infos:
+            raise ValueError(f"{models_dir / 'models_info.json'}: obj_id {obj_id} is absent "
+                             f"(known: {sorted(infos)})")
+        info = infos[obj_id]
+        mesh = load_mesh(models_dir / model_filename(obj_id))
+        models.append(ObjectModel(
+            obj_id=obj_id, mesh=mesh,
+            symmetries_discrete=[np.reshape(s, (4, 4)) for s in info.get("symmetries_discrete", [])],
+            symmetries_continuous=info.get("symmetries_continuous", []),
+            name=f"obj_{obj_id:06d}", diameter=info["diameter"]))
+    return models
+
+
+def save_models(models_dir: str | Path, models: list[ObjectModel]) -> None:
+    """Write models as a BOP ``models/`` folder: ``obj_XXXXXX.ply`` (binary, with vertex colours) and models_info."""
+    from epos_lightning.utils import atomic_path
+
+    models_dir = Path(models_dir)
+    models_dir.mkdir(parents=True, exist_ok=True)
+    for m in models:
+        with atomic_path(models_dir / model_filename(m.obj_id)) as tmp:
+            m.mesh.export(tmp, file_type="ply")
+    write_models_info(models_dir / "models_info.json", {m.obj_id: m.info() for m in models})

@@ -1,0 +1,194 @@
+"""Headless pyrender renderer for multi-object scenes: RGB (lit, vertex colours or textures), depth in mm and
+per-pixel instance ids, under OpenCV/BOP camera conventions.
+
+The two conventions that differ between OpenCV and OpenGL are handled here and nowhere else (and proven by
+``tests/render/test_renderer.py`` against kornia projection):
+
+* Axes: an OpenCV model-to-camera pose becomes the OpenGL pose ``diag(1, -1, -1) @ [R | t]`` (camera at identity).
+* Pixel centres: OpenGL samples pixel i at window coordinate i + 0.5 while OpenCV puts the centre of pixel i at i;
+  passing ``cx + 0.5, cy + 0.5`` to pyrender's intrinsics camera makes pixel i sample the OpenCV point u = i.
+
+Depth and instance ids come from pyrender's segmentation pass (no multisampling, so every pixel is a point sample
+at its centre); RGB from a lit pass. GL contexts are created lazily in the process that renders (one made before a
+DataLoader fork hangs the workers) and never pickled; one context per output size.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+from epos_lightning.render.gl import import_pyrender
+from epos_lightning.utils import check_intrinsics
+
+_CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@dataclass
+class Instance:
+    """One object instance in a scene: contiguous object index and its model-to-camera pose (mm)."""
+
+    obj_index: int
+    R_m2c: np.ndarray  # (3, 3)
+    t_m2c: np.ndarray  # (3,) mm
+
+
+@dataclass
+class Lighting:
+    """A directional light (direction in the camera frame, OpenCV axes) plus ambient light, intensities in [0, ~5]."""
+
+    direction: tuple[float, float, float] = (0.3, 0.5, 1.0)
+    intensity: float = 3.0
+    ambient: float = 0.35
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+@dataclass
+class RenderOutput:
+    """Depth (H, W) float32 mm (0 = background), instance (H, W) int32 (index into the instance list, -1 =
+    background) and, when asked for, rgb (H, W, 3) uint8 (background black)."""
+
+    depth_mm: np.ndarray
+    instance: np.ndarray
+    rgb: np.ndarray | None = None
+
+
+class _Context:
+    """One pyrender OffscreenRenderer of a fixed size with its own copies of the meshes."""
+
+    def __init__(self, pyrender, meshes: list[trimesh.Trimesh], width: int, height: int):
+        self.pyrender = pyrender
+        self.renderer = pyrender.OffscreenRenderer(width, height)
+        self.meshes = [pyrender.Mesh.from_trimesh(m, smooth=False) for m in meshes]
+        _fix_program_cache(self.renderer)
+
+    def delete(self) -> None:
+        try:
+            self.renderer.delete()
+        except Exception:
+            pass
+
+
+class Renderer:
+    """Renders scenes of the given meshes (mm) with a pinhole camera K (OpenCV convention).
+
+    Args:
+        meshes: one trimesh per contiguous object index.
+        znear_mm, zfar_mm: clipping planes; depth precision is best with ``znear`` as large as the scenes allow.
+    """
+
+    def __init__(self, meshes: list[trimesh.Trimesh], znear_mm: float = 50.0, zfar_mm: float = 10000.0):
+        if not meshes:
+            raise ValueError("meshes: at least one mesh is needed")
+        if not 0 < znear_mm < zfar_mm:
+            raise ValueError(f"znear_mm, zfar_mm: need 0 < znear < zfar, got {znear_mm}, {zfar_mm}")
+        self.meshes = list(meshes)
+        self.znear_mm = float(znear_mm)
+        self.zfar_mm = float(zfar_mm)
+        self._contexts: dict[tuple[int, int], _Context] = {}
+        self._pid: int | None = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_contexts"] = {}
+        state["_pid"] = None
+        return state
+
+    def _context(self, width: int, height: int) -> _Context:
+        if self._pid != os.getpid():  # new process (fork): the parent's contexts must not be touched
+            self._contexts = {}
+            self._pid = os.getpid()
+        key = (int(width), int(height))
+        if key not in self._contexts:
+            self._contexts[key] = _Context(import_pyrender(), self.meshes, *key)
+        return self._contexts[key]
+
+    def delete(self) -> None:
+        """Free the GL contexts of this process."""
+        if self._pid == os.getpid():
+            for c in self._contexts.values():
+                c.delete()
+        self._contexts = {}
+
+    def render(self, K: np.ndarray | torch.Tensor, instances: list[Instance], width: int, height: int,
+               rgb: bool = False, lighting: Lighting | None = None) -> RenderOutput:
+        """Render the instances with intrinsics K into a ``width`` x ``height`` image.
+
+        Returns depth (mm), instance ids and optionally a lit RGB image; see :class:`RenderOutput`.
+        """
+        K = _check_K(K)
+        ctx = self._context(width, height)
+        pr = ctx.pyrender
+        scene = pr.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=(0.0, 0.0, 0.0))
+        cam = pr.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5,
+                                  znear=self.znear_mm, zfar=self.zfar_mm)
+        scene.add(cam, pose=np.eye(4))
+        seg = {}
+        for k, inst in enumerate(instances):
+            if not 0 <= inst.obj_index < len(ctx.meshes):
+                raise ValueError(f"instances[{k}].obj_index: {inst.obj_index} is not in 0..{len(ctx.meshes) - 1}")
+            pose = np.eye(4)
+            pose[:3, :3] = np.asarray(inst.R_m2c, dtype=np.float64).reshape(3, 3)
+            pose[:3, 3] = np.asarray(inst.t_m2c, dtype=np.float64).reshape(3)
+            if not np.isfinite(pose).all():
+                raise ValueError(f"instances[{k}]: pose contains NaN or inf")
+            if pose[2, 3] <= 0:
+                raise ValueError(f"instances[{k}].t_m2c: the object is behind the camera (z = {pose[2, 3]} mm)")
+            node = scene.add(ctx.meshes[inst.obj_index], pose=_CV_TO_GL @ pose)
+            seg[node] = ((k + 1) % 256, (k + 1) // 256, 0)
+        color, depth = ctx.renderer.render(scene, flags=pr.RenderFlags.SEG, seg_node_map=seg)
+        ids = color[..., 0].astype(np.int32) + 256 * color[..., 1].astype(np.int32) - 1
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+        ids[depth <= 0] = -1
+        out = RenderOutput(depth_mm=depth, instance=ids)
+        if rgb:
+            light = lighting or Lighting()
+            scene.ambient_light = np.array(light.color) * light.ambient
+            d = np.asarray(light.direction, dtype=np.float64)
+            d = d / (np.linalg.norm(d) + 1e-12)
+            # A directional light shines along its node's -z axis; point that axis along -d in OpenGL camera axes.
+            z_gl = _CV_TO_GL[:3, :3] @ -d
+            pose = np.eye(4)
+            pose[:3, :3] = _frame_with_z(z_gl)
+            scene.add(pr.DirectionalLight(color=light.color, intensity=light.intensity), pose=pose)
+            color, _ = ctx.renderer.render(scene)
+            out.rgb = np.ascontiguousarray(color[..., :3])
+        return out
+
+
+def _fix_program_cache(offscreen) -> None:
+    """Make pyrender's shader cache hit under OSMesa.
+
+    pyrender keys compiled shader programs by the current GL context object; PyOpenGL's OSMesa context pointers
+    compare by identity, so every frame recompiled every shader (about 20 ms a frame). Each of our renderers owns
+    exactly one context, so keying by shaders and defines alone is safe.
+    """
+    cache = offscreen._renderer._program_cache
+    programs: dict = {}
+    original = cache.get_program
+
+    def get_program(vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        key = (vertex_shader, fragment_shader, geometry_shader, tuple(sorted((defines or {}).items())))
+        if key not in programs:
+            programs[key] = original(vertex_shader, fragment_shader, geometry_shader, defines)
+        return programs[key]
+
+    cache.get_program = get_program
+
+
+def _frame_with_z(z: np.ndarray) -> np.ndarray:
+    z = z / np.linalg.norm(z)
+    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def _check_K(K) -> np.ndarray:
+    Kt = torch.as_tensor(np.asarray(K, dtype=np.float64))
+    check_intrinsics(Kt, "K")
+    return Kt.numpy()

@@ -1,0 +1,128 @@
+"""The renderer's conventions against independent projection (kornia) and analytic geometry:
+silhouettes to 0.1 px, depth to 0.01 mm, instance ids and occlusion order."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from epos_lightning.geometry.camera import project_points, transform_points
+from epos_lightning.render import Instance, Lighting, Renderer
+
+pytestmark = pytest.mark.render
+
+K = np.array([[572.4, 0.0, 325.26], [0.0, 573.57, 242.05], [0.0, 0.0, 1.0]])
+W, H = 160, 120
+Ks = np.array([[300.0, 0.0, 79.3], [0.0, 310.0, 61.7], [0.0, 0.0, 1.0]])
+
+
+def _random_rotation(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    return trimesh.transformations.quaternion_matrix(q)[:3, :3]
+
+
+def _two_sided_triangle(tri: np.ndarray) -> trimesh.Trimesh:
+    return trimesh.Trimesh(tri, [[0, 1, 2], [0, 2, 1]], process=False)
+
+
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _inside_and_edge_distance(uv_tri: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For pixel centres px (P, 2): inside the 2D triangle, and distance to its nearest edge (px)."""
+    inside = np.ones(len(px), dtype=bool)
+    sign = np.sign(_cross2(uv_tri[1] - uv_tri[0], uv_tri[2] - uv_tri[0]))
+    dist = np.full(len(px), np.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        e = uv_tri[b] - uv_tri[a]
+        c = _cross2(e, px - uv_tri[a]) * sign
+        inside &= c > 0
+        t = np.clip(((px - uv_tri[a]) @ e) / (e @ e), 0.0, 1.0)
+        dist = np.minimum(dist, np.linalg.norm(px - (uv_tri[a] + t[:, None] * e), axis=1))
+    return inside, dist
+
+
+@pytest.fixture(scope="module")
+def triangle_case():
+    rng = np.random.default_rng(3)
+    tri = 1.6 * np.array([[-60.0, -40.0, 0.0], [55.0, -30.0, 5.0], [-10.0, 50.0, -8.0]])
+    renderer = Renderer([_two_sided_triangle(tri)], znear_mm=100.0)
+    cases = []
+    for _ in range(4):
+        R = _random_rotation(rng)
+        R = R if (R @ [0, 0, 1])[2] < -0.3 else R @ np.diag([1.0, -1.0, -1.0])  # keep the face fairly frontal
+        t = np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(450, 700)])
+        out = renderer.render(Ks, [Instance(0, R, t)], W, H)
+        cases.append((tri, R, t, out))
+    return cases
+
+
+def test_silhouette_matches_projection(triangle_case):
+    vv, uu = np.mgrid[0:H, 0:W]
+    px = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)
+    for tri, R, t, out in triangle_case:
+        cam = transform_points(torch.tensor(R), torch.tensor(t), torch.tensor(tri))
+        uv = project_points(cam[None], torch.tensor(Ks)[None])[0].numpy()
+        inside, dist = _inside_and_edge_distance(uv, px)
+        rendered = (out.instance.ravel() == 0)
+        far = dist > 0.1
+        assert far.sum() > 1000
+        np.testing.assert_array_equal(rendered[far], inside[far])
+        # The test can fail: a half-pixel shift of the projection breaks it.
+        shifted, dist_s = _inside_and_edge_distance(uv + 0.5, px)
+        assert (rendered[dist_s > 0.1] != shifted[dist_s > 0.1]).sum() > 10
+
+
+def test_depth_matches_plane_intersection(triangle_case):
+    vv, uu = np.mgrid[0:H, 0:W]
+    rays = np.stack([uu, vv, np.ones_like(uu)], -1).reshape(-1, 3).astype(np.float64) @ np.linalg.inv(Ks).T
+    for tri, R, t, out in triangle_case:
+        cam = tri @ R.T + t
+        n = np.cross(cam[1] - cam[0], cam[2] - cam[0])
+        z = (n @ cam[0]) / (rays @ n)  # ray (x, y, 1) * z hits the plane
+        mask = out.instance.ravel() == 0
+        assert mask.sum() > 1000
+        np.testing.assert_allclose(out.depth_mm.ravel()[mask], z[mask], atol=0.01, rtol=0)
+        assert (out.depth_mm.ravel()[~mask] == 0).all()
+
+
+def test_occlusion_order_and_ids():
+    box = trimesh.creation.box(extents=(60.0, 60.0, 60.0))
+    renderer = Renderer([box, box])
+    near = Instance(1, np.eye(3), np.array([10.0, 0.0, 500.0]))
+    far = Instance(0, np.eye(3), np.array([-20.0, 0.0, 700.0]))
+    out = renderer.render(Ks, [far, near], W, H, rgb=True, lighting=Lighting())
+    ids = out.instance
+    assert set(np.unique(ids)) == {-1, 0, 1}
+    # Where both project, the nearer (instance 1) wins and its front face is at z = 470 mm.
+    assert np.allclose(out.depth_mm[ids == 1], 470.0, atol=0.01)
+    assert np.allclose(out.depth_mm[ids == 0], 670.0, atol=0.01)
+    u_near = 79.3 + 300.0 * np.array([-20.0, 40.0]) / 470.0
+    row = ids[61]
+    cols = np.nonzero(row == 1)[0]
+    assert abs(cols.min() - u_near[0]) < 1.0 and abs(cols.max() - u_near[1]) < 1.0
+    assert out.rgb.shape == (H, W, 3) and out.rgb[ids >= 0].mean() > 20 and out.rgb[ids < 0].max() == 0
+
+
+def test_bad_input_raises():
+    renderer = Renderer([trimesh.creation.box()])
+    with pytest.raises(ValueError, match="behind the camera"):
+        renderer.render(Ks, [Instance(0, np.eye(3), np.array([0.0, 0.0, -5.0]))], W, H)
+    with pytest.raises(ValueError, match="obj_index"):
+        renderer.render(Ks, [Instance(3, np.eye(3), np.array([0.0, 0.0, 500.0]))], W, H)
+    bad = Ks.copy()
+    bad[0, 0] = 0.0
+    with pytest.raises(ValueError, match="focal"):
+        renderer.render(bad, [], W, H)
+
+
+def test_renderer_pickles_without_context(tmp_path):
+    import pickle
+
+    renderer = Renderer([trimesh.creation.box(extents=(50, 50, 50))])
+    renderer.render(Ks, [Instance(0, np.eye(3), np.array([0.0, 0.0, 400.0]))], W, H)
+    clone = pickle.loads(pickle.dumps(renderer))
+    out = clone.render(Ks, [Instance(0, np.eye(3), np.array([0.0, 0.0, 400.0]))], W, H)
+    assert (out.instance == 0).sum() > 100
