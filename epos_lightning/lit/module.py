@@ -1,0 +1,225 @@
+"""``EposModule``: the LightningModule that trains and validates the EPOS network.
+
+It wraps :class:`~epos_lightning.model.EposNet` and :func:`~epos_lightning.model.epos_loss`: one shared step for
+training and validation logs the three loss terms, the total, the learning rate and pixel metrics (object IoU,
+fragment accuracy, coordinate error in mm when fragment sizes are known, otherwise normalised), and writes image
+panels to TensorBoard every N steps. The optimiser is SGD with momentum (the authors' code), Adam or AdamW, with
+weight decay on convolution weights only and a polynomial learning-rate decay. Written by hand: the parameter
+grouping for weight decay, the batch checks, and the glue; the optimisers and ``PolynomialLR`` are torch's.
+
+Batch contract (a dict): ``image`` (B,3,H,W) float in [0,1]; ``K`` (B,3,3); ``obj_label``, ``frag_label`` (B,h,w)
+int64 at h = H/4, w = W/4; ``frag_coords`` (B,h,w,3); ``gt_obj`` (B,I), ``gt_R`` (B,I,3,3), ``gt_t`` (B,I,3),
+``gt_valid`` (B,I) (pose keys are used only by pose-level validation).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+import torch
+from lightning.pytorch import LightningModule
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch import nn
+
+from epos_lightning.lit.panels import epos_panels
+from epos_lightning.model import (
+    BackboneName,
+    EposNet,
+    EposSparseOutput,
+    PixelMetrics,
+    epos_loss,
+    foreground_index,
+    gather_dense,
+    pixel_metrics,
+)
+from epos_lightning.model.loss import EposLossTerms
+from epos_lightning.utils import check_shape
+
+OptimizerName = Literal["sgd", "adam", "adamw"]
+HeadMode = Literal["gathered", "full"]
+
+
+class EposModule(LightningModule):
+    """EPOS network training and validation.
+
+    Args:
+        num_objects: m (linked from the DataModule).
+        num_fragments: n per object (linked from the DataModule).
+        backbone: ``"resnet50"``, ``"resnet101"`` or ``"mobilenet_v3_large"``.
+        backbone_weights: optional local file with backbone weights; nothing is downloaded.
+        freeze_bn: batch-norm statistics frozen, affine trainable (the paper's setting).
+        frozen_stages: backbone stages (0..5) without gradient.
+        fragment_sizes: optional (m, n) fragment sizes h in mm (a nested list or a tensor), for the coordinate
+            error in mm; stored as the buffer ``fragment_sizes_mm`` (NaN when unknown), not as a hyper-parameter.
+        lambda1, lambda2, huber_delta: loss weights and Huber delta (paper: 1, 100, 1).
+        optimizer: ``"sgd"`` (momentum, the authors' code), ``"adam"`` or ``"adamw"``.
+        lr: base learning rate (paper: 1e-4).
+        momentum: SGD momentum.
+        weight_decay: applied to convolution weights only (not biases, batch norm, depthwise convolutions).
+        poly_power: power of the polynomial decay to 0 over ``max_steps``.
+        max_steps: length of the decay; ``None`` takes the trainer's estimated number of steps.
+        tau_a: object probability threshold of the inference path (paper: 0.1).
+        log_images_every_n_steps: TensorBoard image panels every N training steps (0 disables them); validation
+            logs panels of its first batch.
+        head_mode: ``"gathered"`` (fragment heads only for the GT object at foreground pixels) or ``"full"``
+            (dense heads, then sliced; memory grows with m; for comparison only).
+    """
+
+    def __init__(
+        self,
+        num_objects: int,
+        num_fragments: int = 64,
+        backbone: BackboneName = "resnet101",
+        backbone_weights: str | None = None,
+        freeze_bn: bool = True,
+        frozen_stages: int = 0,
+        fragment_sizes: list[list[float]] | None = None,
+        lambda1: float = 1.0,
+        lambda2: float = 100.0,
+        huber_delta: float = 1.0,
+        optimizer: OptimizerName = "sgd",
+        lr: float = 1e-4,
+        momentum: float = 0.9,
+        weight_decay: float = 4e-5,
+        poly_power: float = 0.9,
+        max_steps: int | None = None,
+        tau_a: float = 0.1,
+        log_images_every_n_steps: int = 500,
+        head_mode: HeadMode = "gathered",
+    ):
+        super().__init__()
+        if optimizer not in ("sgd", "adam", "adamw"):
+            raise ValueError(f"optimizer: expected 'sgd', 'adam' or 'adamw', got {optimizer!r}")
+        if head_mode not in ("gathered", "full"):
+            raise ValueError(f"head_mode: expected 'gathered' or 'full', got {head_mode!r}")
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps!r}")
+        self.save_hyperparameters(ignore=["fragment_sizes"])
+        self.net = EposNet(num_objects, num_fragments, backbone=backbone, weights=backbone_weights,
+                           freeze_bn=freeze_bn, frozen_stages=frozen_stages)
+        if fragment_sizes is None:
+            sizes = torch.full((num_objects, num_fragments), float("nan"))
+        else:
+            sizes = torch.as_tensor(fragment_sizes, dtype=torch.float32).detach().clone()
+            check_shape(sizes, "fragment_sizes", f"{num_objects} {num_fragments}")
+            if not bool((sizes > 0).all()):
+                raise ValueError("fragment_sizes: expected positive sizes in mm")
+        self.register_buffer("fragment_sizes_mm", sizes)
+
+    # -- forward ---------------------------------------------------------------------------------------------
+    def forward(self, image: torch.Tensor) -> EposSparseOutput:
+        """Inference path: fragment heads only for objects above ``tau_a``."""
+        return self.net.forward_infer(image, self.hparams.tau_a)
+
+    def _check_batch(self, batch: dict[str, torch.Tensor]) -> None:
+        for key in ("image", "obj_label", "frag_label", "frag_coords"):
+            if key not in batch:
+                raise ValueError(f"batch: missing key {key!r} (got {sorted(batch)})")
+        s = check_shape(batch["image"], "batch['image']", "B 3 H W")
+        B, h, w = s["B"], s["H"] // 4, s["W"] // 4
+        check_shape(batch["obj_label"], "batch['obj_label']", f"{B} {h} {w}")
+        check_shape(batch["frag_label"], "batch['frag_label']", f"{B} {h} {w}")
+        check_shape(batch["frag_coords"], "batch['frag_coords']", f"{B} {h} {w} 3")
+
+    def _shared_step(
+        self, batch: dict[str, torch.Tensor], stage: str
+    ) -> tuple[EposLossTerms, EposSparseOutput, PixelMetrics]:
+        self._check_batch(batch)
+        image, obj_label = batch["image"], batch["obj_label"]
+        if self.hparams.head_mode == "gathered":
+            out = self.net.forward_train(image, obj_label)
+        else:
+            out = gather_dense(self.net(image), foreground_index(obj_label, self.hparams.num_objects))
+        terms = epos_loss(out, obj_label, batch["frag_label"], batch["frag_coords"], lambda1=self.hparams.lambda1,
+                          lambda2=self.hparams.lambda2, huber_delta=self.hparams.huber_delta)
+        sizes = self.fragment_sizes_mm
+        known = not bool(torch.isnan(sizes).any())
+        metrics = pixel_metrics(out, obj_label, batch["frag_label"], batch["frag_coords"],
+                                fragment_sizes_mm=sizes if known else None)
+
+        values = {"loss": terms.total, "loss_obj": terms.obj, "loss_frag": terms.frag, "loss_coord": terms.coord,
+                  "obj_iou": metrics.obj_iou, "frag_acc": metrics.frag_acc,
+                  ("coord_err_mm" if metrics.coord_err_mm else "coord_err_norm"): metrics.coord_err}
+        train = stage == "train"
+        for name, value in values.items():
+            if value is not None:
+                self.log(f"{stage}/{name}", value.detach(), on_step=train, on_epoch=not train,
+                         prog_bar=name == "loss", sync_dist=not train, batch_size=image.shape[0])
+        return terms, out, metrics
+
+    # -- steps -----------------------------------------------------------------------------------------------
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        terms, out, metrics = self._shared_step(batch, "train")
+        if self.trainer.optimizers:
+            self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], on_step=True, on_epoch=False,
+                     batch_size=batch["image"].shape[0])
+        every = self.hparams.log_images_every_n_steps
+        if every > 0 and self.global_step % every == 0:
+            self._log_panels(batch, out, metrics, "train")
+        return terms.total
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        _, out, metrics = self._shared_step(batch, "val")
+        if batch_idx == 0 and self.hparams.log_images_every_n_steps > 0:
+            self._log_panels(batch, out, metrics, "val")
+        self.pose_validation_step(batch, batch_idx)
+
+    # == POSE-LEVEL VALIDATION HOOK (later issue) =============================================================
+    def pose_validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        """Pose-level validation of one batch; a no-op until the fitting and BOP evaluation land.
+
+        The intended body: ``self.net.forward_infer(batch["image"], self.hparams.tau_a)`` -> correspondences
+        (``epos_lightning.inference``) -> ``fit_poses`` -> BOP errors against ``gt_obj``/``gt_R``/``gt_t``/
+        ``gt_valid``, accumulated for :meth:`on_validation_epoch_end`.
+        """
+
+    def on_validation_epoch_end(self) -> None:
+        """Reduce what :meth:`pose_validation_step` accumulated (e.g. log ``val/ar``); a no-op for now."""
+
+    # =========================================================================================================
+
+    def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> EposSparseOutput:
+        image = batch["image"] if isinstance(batch, dict) else batch
+        return self(image)
+
+    def _log_panels(self, batch, out: EposSparseOutput, metrics: PixelMetrics, stage: str) -> None:
+        if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:
+            return
+        panels = epos_panels(batch, out, metrics, self.hparams.num_fragments)
+        for tag, img in panels.items():
+            self.logger.experiment.add_image(f"{stage}/{tag}", img.cpu(), self.global_step)
+
+    # -- optimisation ----------------------------------------------------------------------------------------
+    def parameter_groups(self) -> list[dict[str, Any]]:
+        """Trainable parameters split into conv weights (with weight decay) and the rest (without)."""
+        decay, no_decay = [], []
+        for module in self.net.modules():
+            for name, p in module.named_parameters(recurse=False):
+                if not p.requires_grad:
+                    continue
+                depthwise = isinstance(module, nn.Conv2d) and module.groups > 1 and module.groups == module.in_channels
+                if isinstance(module, nn.Conv2d) and name == "weight" and not depthwise:
+                    decay.append(p)
+                else:
+                    no_decay.append(p)
+        return [{"params": decay, "weight_decay": self.hparams.weight_decay},
+                {"params": no_decay, "weight_decay": 0.0}]
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        hp = self.hparams
+        groups = self.parameter_groups()
+        if hp.optimizer == "sgd":
+            opt = torch.optim.SGD(groups, lr=hp.lr, momentum=hp.momentum)
+        elif hp.optimizer == "adam":
+            opt = torch.optim.Adam(groups, lr=hp.lr)
+        else:
+            opt = torch.optim.AdamW(groups, lr=hp.lr)
+        total = hp.max_steps
+        if total is None:
+            total = self.trainer.estimated_stepping_batches
+            if not math.isfinite(total) or total < 1:
+                raise ValueError("max_steps: cannot infer the length of the poly decay from the trainer; "
+                                 "set model.max_steps or trainer.max_steps")
+        sched = torch.optim.lr_scheduler.PolynomialLR(opt, total_iters=int(total), power=hp.poly_power)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}

@@ -1,0 +1,144 @@
+"""EposModule: a short Trainer fit on random tensors in the batch contract with TensorBoard (scalar and image tags
+written), weight-decay parameter groups, the poly schedule, fragment sizes, and argument errors."""
+
+from __future__ import annotations
+
+import glob
+
+import pytest
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from epos_lightning.lit import EposModule
+
+M, N, H, W = 2, 4, 32, 48
+
+
+class RandomEposData(Dataset):
+    """Random samples in the data contract (at stride 4)."""
+
+    def __init__(self, length: int = 4):
+        self.length = length
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
+        g = torch.Generator().manual_seed(idx)
+        h, w = H // 4, W // 4
+        obj_label = torch.randint(0, M + 1, (h, w), generator=g)
+        obj_label[0, 0] = 255
+        return {
+            "image": torch.rand(3, H, W, generator=g),
+            "K": torch.tensor([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]),
+            "obj_label": obj_label,
+            "frag_label": torch.randint(0, N, (h, w), generator=g),
+            "frag_coords": torch.rand(h, w, 3, generator=g) - 0.5,
+            "gt_obj": torch.tensor([0, -1]),
+            "gt_R": torch.eye(3).expand(2, 3, 3).clone(),
+            "gt_t": torch.tensor([[0.0, 0.0, 500.0], [0.0, 0.0, 0.0]]),
+            "gt_valid": torch.tensor([True, False]),
+        }
+
+
+def _module(**kwargs) -> EposModule:
+    return EposModule(num_objects=M, num_fragments=N, backbone="mobilenet_v3_large", **kwargs)
+
+
+def test_fit_writes_tensorboard_scalars_and_images(tmp_path):
+    from lightning.pytorch import Trainer
+    from lightning.pytorch.loggers import TensorBoardLogger
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    torch.manual_seed(0)
+    model = _module(optimizer="adamw", lr=1e-3, log_images_every_n_steps=2,
+                    fragment_sizes=torch.full((M, N), 12.0))
+    logger = TensorBoardLogger(tmp_path, name="epos", default_hp_metric=False)
+    trainer = Trainer(max_steps=3, accelerator="cpu", logger=logger, log_every_n_steps=1, limit_val_batches=1,
+                      enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                      num_sanity_val_steps=0)
+    data = DataLoader(RandomEposData(6), batch_size=2)  # 3 steps = one epoch, then validation
+    trainer.fit(model, train_dataloaders=data, val_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+    assert trainer.global_step == 3
+    assert not any(m.training for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
+
+    events = glob.glob(str(tmp_path / "epos" / "version_0" / "events.*"))
+    assert events
+    acc = EventAccumulator(events[0], size_guidance={"images": 0, "scalars": 0})
+    acc.Reload()
+    scalars = set(acc.Tags()["scalars"])
+    for stage in ("train", "val"):
+        for name in ("loss", "loss_obj", "loss_frag", "loss_coord", "obj_iou", "frag_acc", "coord_err_mm"):
+            assert f"{stage}/{name}" in scalars, (stage, name, scalars)
+    assert "train/lr" in scalars
+    lrs = [e.value for e in acc.Scalars("train/lr")]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] < lrs[0]
+    images = set(acc.Tags()["images"])
+    for stage in ("train", "val"):
+        for tag in ("input", "obj_labels", "frag_labels", "coord_err"):
+            assert f"{stage}/{tag}" in images, (stage, tag, images)
+    assert all(torch.isfinite(torch.tensor(e.value)) for e in acc.Scalars("train/loss"))
+
+
+def test_fast_dev_run_with_normalised_coordinate_error():
+    from lightning.pytorch import Trainer
+
+    model = _module(log_images_every_n_steps=1)  # DummyLogger under fast_dev_run: panels are skipped
+    trainer = Trainer(fast_dev_run=1, accelerator="cpu", enable_progress_bar=False, enable_model_summary=False)
+    data = DataLoader(RandomEposData(2), batch_size=2)
+    trainer.fit(model, train_dataloaders=data, val_dataloaders=data)
+    assert "val/coord_err_norm" in trainer.callback_metrics
+    assert "val/coord_err_mm" not in trainer.callback_metrics
+
+
+def test_weight_decay_groups_and_poly_schedule():
+    model = _module(weight_decay=4e-5, max_steps=10, lr=1e-4, optimizer="sgd", momentum=0.9)
+    cfg = model.configure_optimizers()
+    opt, sched = cfg["optimizer"], cfg["lr_scheduler"]["scheduler"]
+    assert isinstance(opt, torch.optim.SGD) and opt.param_groups[0]["momentum"] == 0.9
+    decay = {id(p) for p in opt.param_groups[0]["params"]}
+    assert opt.param_groups[0]["weight_decay"] == 4e-5 and opt.param_groups[1]["weight_decay"] == 0.0
+    net = model.net
+    assert id(net.coord_head.weight) in decay and id(net.decoder[0][0].weight) in decay
+    assert id(net.coord_head.bias) not in decay and id(net.decoder[0][1].weight) not in decay
+    depthwise = next(mod for mod in net.modules() if isinstance(mod, torch.nn.Conv2d) and mod.groups > 1)
+    assert id(depthwise.weight) not in decay
+    n_params = sum(len(g["params"]) for g in opt.param_groups)
+    assert n_params == sum(1 for p in net.parameters() if p.requires_grad)
+    lrs = []
+    for _ in range(10):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    expected = [1e-4 * (1 - k / 10) ** 0.9 for k in range(10)]
+    assert lrs == pytest.approx(expected, rel=1e-6)
+    assert opt.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-12)
+    assert isinstance(_module(optimizer="adam", max_steps=5).configure_optimizers()["optimizer"], torch.optim.Adam)
+
+
+def test_bad_arguments_and_batch():
+    with pytest.raises(ValueError, match="optimizer"):
+        _module(optimizer="rmsprop")
+    with pytest.raises(ValueError, match="fragment_sizes"):
+        _module(fragment_sizes=[[1.0] * N])
+    with pytest.raises(ValueError, match="backbone"):
+        EposModule(num_objects=M, num_fragments=N, backbone="vgg16")
+    model = _module()
+    batch = torch.utils.data.default_collate([RandomEposData()[0]])
+    batch["frag_label"] = batch["frag_label"][:, :-1]
+    with pytest.raises(ValueError, match="frag_label"):
+        model.training_step(batch, 0)
+    hp = model.hparams
+    assert hp.num_objects == M and hp.backbone == "mobilenet_v3_large" and "fragment_sizes" not in hp
+
+
+def test_inference_forward_and_checkpoint_keeps_fragment_sizes(tmp_path):
+    model = _module(fragment_sizes=[[float(k * N + j + 1) for j in range(N)] for k in range(M)]).eval()
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, H, W))
+    assert out.frag_logits.shape[1] == N and out.index.shape[1] == 4
+    path = tmp_path / "m.ckpt"
+    torch.save({"state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams)}, path)
+    fresh = _module()
+    fresh.load_state_dict(torch.load(path, weights_only=True)["state_dict"])
+    torch.testing.assert_close(fresh.fragment_sizes_mm, model.fragment_sizes_mm)
