@@ -1,0 +1,158 @@
+"""Training-step benchmark of the EPOS network: step time and peak memory with full vs gathered heads, and
+images/s of a training step at the demo size.
+
+Part 1 runs, for m = 1, 8, 30 objects at n = 64 fragments and 480x640 input (flags change all of these), one
+SGD training step (forward, three-part loss, backward, update) with the fragment and coordinate heads computed
+either densely for all objects ("full", 4mn+m+1 channels at every pixel) or only for the GT object at foreground
+pixels ("gathered"). Part 2 reports images/s of the gathered training step for MobileNetV3 at the demo size.
+Every configuration runs in its own subprocess so that its peak memory is its own: on CUDA
+``torch.cuda.max_memory_allocated``, on CPU the process's peak resident set size (``resource.getrusage``), reported
+as the increase over the state just before the first step. Batches are random tensors in the data contract
+(``--fg-fraction`` of the pixels foreground, spread over the objects); data loading is not included.
+
+Usage::
+
+    python scripts/bench_train.py                       # defaults above, on CUDA if available
+    python scripts/bench_train.py --height 240 --width 320 --objects 1 8 --steps 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+import torch
+
+from epos_lightning.model import EposNet, epos_loss, foreground_index, gather_dense
+
+
+def _batch(batch_size: int, height: int, width: int, m: int, n: int, fg_fraction: float, device) -> dict:
+    g = torch.Generator().manual_seed(0)
+    h, w = height // 4, width // 4
+    fg = torch.rand(batch_size, h, w, generator=g) < fg_fraction
+    obj = torch.randint(1, m + 1, (batch_size, h, w), generator=g) * fg
+    return {
+        "image": torch.rand(batch_size, 3, height, width, generator=g).to(device),
+        "obj_label": obj.to(device),
+        "frag_label": torch.randint(0, n, (batch_size, h, w), generator=g).to(device),
+        "frag_coords": (torch.rand(batch_size, h, w, 3, generator=g) - 0.5).to(device),
+    }
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kilobytes
+
+
+def run_single(args) -> dict:
+    """One configuration in this process; returns its measurements."""
+    device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    net = EposNet(args.m, args.fragments, backbone=args.backbone).to(device).train()
+    opt = torch.optim.SGD(net.parameters(), lr=1e-4, momentum=0.9)
+    batch = _batch(args.batch, args.height, args.width, args.m, args.fragments, args.fg_fraction, device)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        if args.mode == "gathered":
+            out = net.forward_train(batch["image"], batch["obj_label"])
+        else:
+            out = gather_dense(net(batch["image"]), foreground_index(batch["obj_label"], args.m))
+        loss = epos_loss(out, batch["obj_label"], batch["frag_label"], batch["frag_coords"]).total
+        loss.backward()
+        opt.step()
+        return float(loss)
+
+    cuda = device.type == "cuda"
+    if cuda:
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated() / 2**20
+    else:
+        base = _rss_mb()
+    step()  # warm-up (also allocates the optimiser state)
+    times = []
+    for _ in range(args.steps):
+        if cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        step()
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else _rss_mb()
+    t = sorted(times)[len(times) // 2]
+    return {"m": args.m, "mode": args.mode, "step_s": t, "img_per_s": args.batch / t, "peak_mb": peak,
+            "step_mb": peak - base, "channels": 4 * args.m * args.fragments + args.m + 1}
+
+
+def _child(args, **over) -> dict:
+    cmd = [sys.executable, __file__, "--single", "--device", args.device, "--backbone", over.get("backbone", args.backbone),
+           "--fragments", str(over.get("fragments", args.fragments)), "--height", str(over.get("height", args.height)),
+           "--width", str(over.get("width", args.width)), "--batch", str(over.get("batch", args.batch)),
+           "--steps", str(args.steps), "--fg-fraction", str(args.fg_fraction), "--threads", str(args.threads),
+           "--m", str(over["m"]), "--mode", over["mode"]]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        return {"m": over["m"], "mode": over["mode"], "error": (res.stderr.strip().splitlines() or ["?"])[-1]}
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--backbone", default="mobilenet_v3_large")
+    p.add_argument("--objects", type=int, nargs="+", default=[1, 8, 30])
+    p.add_argument("--fragments", type=int, default=64)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--steps", type=int, default=3, help="timed steps after one warm-up step (median reported)")
+    p.add_argument("--fg-fraction", type=float, default=0.25)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    p.add_argument("--demo-height", type=int, default=240)
+    p.add_argument("--demo-width", type=int, default=320)
+    p.add_argument("--demo-batch", type=int, default=4)
+    p.add_argument("--demo-objects", type=int, default=7)
+    p.add_argument("--skip-demo", action="store_true")
+    # internal: run one configuration and print JSON
+    p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--m", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--mode", choices=["full", "gathered"], default="gathered", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.single:
+        print(json.dumps(run_single(args)))
+        return
+
+    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU ({torch.get_num_threads()} threads)"
+    mem = "peak CUDA memory allocated" if args.device.startswith("cuda") else "peak RSS"
+    print(f"# bench_train: {args.backbone}, n={args.fragments}, {args.height}x{args.width}, batch {args.batch}, "
+          f"{device_name}, fg fraction {args.fg_fraction}, median of {args.steps} steps")
+    print(f"| m | channels | heads | step time (s) | {mem} (MiB) | step increase (MiB) |")
+    print("|---:|---:|---|---:|---:|---:|")
+    for m in args.objects:
+        for mode in ("full", "gathered"):
+            r = _child(args, m=m, mode=mode)
+            if "error" in r:
+                print(f"| {m} | {4 * m * args.fragments + m + 1} | {mode} | failed: {r['error']} | | |")
+            else:
+                print(f"| {m} | {r['channels']} | {mode} | {r['step_s']:.3f} | {r['peak_mb']:.0f} | {r['step_mb']:.0f} |")
+            sys.stdout.flush()
+    if not args.skip_demo:
+        r = _child(args, m=args.demo_objects, mode="gathered", backbone="mobilenet_v3_large",
+                   height=args.demo_height, width=args.demo_width, batch=args.demo_batch)
+        if "error" in r:
+            print(f"\ndemo training step failed: {r['error']}")
+        else:
+            print(f"\ndemo training step (mobilenet_v3_large, gathered, m={args.demo_objects}, n={args.fragments}, "
+                  f"{args.demo_height}x{args.demo_width}, batch {args.demo_batch}): {r['img_per_s']:.2f} images/s "
+                  f"({r['step_s']:.3f} s/step, network only, no data loading)")
+
+
+if __name__ == "__main__":
+    main()
