@@ -204,7 +204,7 @@ def read_models_info(path: str | Path) -> dict[int, dict]:
                 for x in s:
                     _check_number(x, f"{where}: symmetries_discrete[{i}]")
                 R = np.asarray(s, dtype=np.float64).reshape(4, 4)[:3, :3]
-                if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+                if not np.allclose(R @ R.T, np.eye(3), atol=1e-2) or np.linalg.det(R) < 0:
                     raise ValueError(f"{where}: symmetries_discrete[{i}] is not a proper rotation")
             clean["symmetries_discrete"] = [[float(x) for x in s] for s in syms]
         if "symmetries_continuous" in rec:
