@@ -1,0 +1,563 @@
+"""Batched multi-instance PnP-RANSAC of EPOS (paper Sec. 3.3) on torch tensors: the public :func:`fit_poses`.
+
+Written by hand on torch; it uses kornia only through the geometry helpers (Rodrigues in the LM). Many problems
+(one object in one image each) are solved at once, each by the same steps as the authors' GC-RANSAC/Progressive-X
+set-up (``notes/epos_original.md`` Sec. 6), arranged for batches:
+
+* hypotheses: triplets sampled PROSAC-style (confidence order, blending to uniform) or uniformly, rejected when
+  they repeat a pixel, when their 2D triangle is smaller than ``tau_t_px2`` or their 3D points are collinear;
+  P3P gives up to four poses each, poses with points behind the camera or det(R) < 0 are dropped;
+* verification: every hypothesis of a chunk is first scored on a fixed random subset of the correspondences, the
+  best few per problem then get the paper's quality q on all of them (per-pixel maximum of the soft support
+  with the truncated threshold ``truncation * tau_r_px``, 6 px by default as in the authors' code);
+* local optimisation of the best-so-far hypothesis after each chunk: least squares (LM) on its per-pixel inliers,
+  optionally with spatially coherent inlier selection (a batched mean-field stand-in for GC-RANSAC's graph cut on
+  the 5D neighbourhood graph ``[u, v, 0.1 x, 0.1 y, 0.1 z]``, radius ``tau_d``); kept only when q improves;
+* early stop per problem once q >= ``tau_q`` (checked after every chunk);
+* final EPnP + LM refinement on the inliers; an instance is accepted with at least ``min_inliers`` inlier pixels;
+* several instances: after each accepted instance the *whole pixels* it explains are removed and the search
+  repeats; then a PEARL-like step assigns every pixel to the instance that explains it best, and refits.
+
+The per-instance ``score`` is the quality q of the final pose over all pixels of the problem, so it ranks a
+well-supported instance above a poorly supported one.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import torch
+
+from epos_lightning.fitting.quality import PixelIndex, compact_pixel_ids, pixel_min, pose_quality, soft_support
+from epos_lightning.geometry.epnp import solve_epnp
+from epos_lightning.geometry.lm import refine_pose_lm
+from epos_lightning.geometry.p3p import _cross, solve_p3p
+from epos_lightning.utils import check_shape
+
+
+class PoseFitResult(NamedTuple):
+    """Poses of up to I instances per problem (I = max(max_instances), at least 1).
+
+    Attributes:
+        R_m2c: (B, I, 3, 3) rotations, model to camera (identity where not found).
+        t_m2c: (B, I, 3) translations in mm (zero where not found).
+        score: (B, I) quality q of the pose over all pixels of the problem, in [0, 1] (0 where not found).
+        found: (B, I) bool.
+        num_inliers: (B, I) int64 inlier pixels (each pixel counted once, through its best correspondence).
+        num_inlier_correspondences: (B, I) int64 correspondences within the inlier threshold.
+        iterations: (B, I) int64 hypothesis-generation iterations spent on each instance.
+    """
+
+    R_m2c: torch.Tensor
+    t_m2c: torch.Tensor
+    score: torch.Tensor
+    found: torch.Tensor
+    num_inliers: torch.Tensor
+    num_inlier_correspondences: torch.Tensor
+    iterations: torch.Tensor
+
+
+class _Problems(NamedTuple):
+    u: torch.Tensor  # (B, N, 2) px
+    X: torch.Tensor  # (B, N, 3) mm
+    bearings: torch.Tensor  # (B, N, 3)
+    K: torch.Tensor  # (B, 3, 3)
+    order: torch.Tensor  # (B, N) correspondence indices by decreasing confidence, valid first
+    pixels: PixelIndex
+    subset: torch.Tensor  # (B, M) correspondence indices for the pre-scoring
+    subset_valid: torch.Tensor  # (B, M)
+    X5: torch.Tensor  # (B, N, 5) neighbourhood descriptors
+    rkey: torch.Tensor  # (B, N) fixed random keys in [0, 1) that pick LM subsets deterministically
+
+
+def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Gather rows ``idx`` (B, ...) of per-problem tensors x (B, N, ...)."""
+    B = x.shape[0]
+    flat = idx.reshape(B, -1)
+    out = torch.gather(x, 1, flat.view(B, -1, *([1] * (x.dim() - 2))).expand(B, flat.shape[1], *x.shape[2:]))
+    return out.view(*idx.shape, *x.shape[2:])
+
+
+def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Squared reprojection errors of H poses per problem, +inf behind the camera.
+
+    Shape: R (B, H, 3, 3), t (B, H, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3) -> (B, H, N)
+    """
+    KR = K.unsqueeze(1) @ R
+    Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).squeeze(-1)
+    P = X.unsqueeze(1) @ KR.transpose(-1, -2) + Kt.unsqueeze(-2)  # (B, H, N, 3)
+    z = P[..., 2]
+    front = z > 1e-6
+    zs = torch.where(front, z, torch.ones_like(z))
+    du = P[..., 0] / zs - u[..., 0].unsqueeze(1)
+    dv = P[..., 1] / zs - u[..., 1].unsqueeze(1)
+    e2 = du * du + dv * dv
+    return torch.where(front & torch.isfinite(e2), e2, torch.full_like(e2, float("inf")))
+
+
+def _inlier_weights(e2: torch.Tensor, pixels: PixelIndex, valid: torch.Tensor, tau_px: float) -> torch.Tensor:
+    """1 for the best correspondence of each pixel when it lies within ``tau_px``, else 0.
+
+    Shape: e2 (B, H, N), valid (B, N) -> (B, H, N)
+    """
+    e2v = torch.where(valid.unsqueeze(1), e2, torch.full_like(e2, float("inf")))
+    best = pixel_min(e2v, pixels.index, pixels.num_slots)
+    best_c = torch.gather(best, 2, pixels.index.unsqueeze(1).expand_as(e2v))
+    return ((e2v <= best_c) & (e2v < tau_px * tau_px)).to(e2.dtype)
+
+
+def _count_inlier_pixels(w: torch.Tensor, pixels: PixelIndex) -> torch.Tensor:
+    B, H, N = w.shape
+    out = torch.zeros(B, H, pixels.num_slots + 1, dtype=w.dtype, device=w.device)
+    out.scatter_reduce_(2, pixels.index.unsqueeze(1).expand(B, H, N), w, reduce="amax", include_self=True)
+    return out[..., :-1].sum(-1).round().long()
+
+
+def _neighbour_lists(X5: torch.Tensor, valid: torch.Tensor, candidates: torch.Tensor, radius: float, k: int):
+    """Up to ``k`` neighbours within ``radius`` of each candidate correspondence (5D descriptors).
+
+    Shape: X5 (B, N, 5), valid (B, N), candidates (B, C) indices -> idx (B, C, k), mask (B, C, k)
+    """
+    Xc = _take(X5, candidates)  # (B, C, 5)
+    vc = _take(valid, candidates)
+    d = torch.cdist(Xc, Xc)
+    d = torch.where(vc.unsqueeze(1) & vc.unsqueeze(2), d, torch.full_like(d, float("inf")))
+    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    kk = min(k, d.shape[-1])
+    dist, nb = d.topk(kk, dim=-1, largest=False)
+    return nb, dist < radius
+
+
+class _SearchState(NamedTuple):
+    R: torch.Tensor
+    t: torch.Tensor
+    q: torch.Tensor
+    iterations: torch.Tensor
+
+
+def fit_poses(
+    points_2d: torch.Tensor,
+    points_3d: torch.Tensor,
+    confidences: torch.Tensor,
+    pixel_ids: torch.Tensor,
+    K: torch.Tensor,
+    max_instances: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    *,
+    tau_r_px: float = 4.0,
+    truncation: float = 1.5,
+    max_iterations: int = 400,
+    tau_q: float = 0.5,
+    tau_t_px2: float = 100.0,
+    tau_d: float = 20.0,
+    min_inliers: int = 6,
+    sampler: Literal["prosac", "uniform"] = "uniform",
+    prosac_start_fraction: float = 0.1,
+    prosac_blend_fraction: float = 0.5,
+    chunk_iterations: int = 100,
+    presample_size: int = 128,
+    candidates_per_chunk: int = 8,
+    local_optimization: Literal["none", "lsq", "graph"] = "lsq",
+    lo_iterations: int = 3,
+    lo_max_points: int = 256,
+    spatial_coherence_weight: float = 0.1,
+    refine_rounds: int = 3,
+    refine_iterations: int = 6,
+    reassign: bool = True,
+    seed: int = 0,
+) -> PoseFitResult:
+    """Estimate up to ``max_instances[b]`` poses of one object from each problem's 2D-3D correspondences.
+
+    Args:
+        points_2d: pixel coordinates (OpenCV centres) of the correspondences.
+        points_3d: model coordinates (mm).
+        confidences: confidence s of each correspondence (orders PROSAC sampling).
+        pixel_ids: int64 id of the pixel each correspondence comes from; alternatives at one pixel share it.
+        K: intrinsics of each problem's image.
+        max_instances: number of instances to fit per problem (0 allowed).
+        valid: which of the N (padded) correspondences are real; non-finite ones are dropped anyway.
+        tau_r_px: inlier-outlier threshold tau_r (px).
+        truncation: the effective threshold is ``truncation * tau_r_px`` (6 px by default, as GC-RANSAC's
+            truncated threshold in the authors' code); it is the tau of the quality q and the inlier test.
+        max_iterations: tau_i, sampled triplets per instance (degenerate samples count).
+        tau_q: early stop once the best hypothesis has q >= tau_q (q over the still unexplained pixels).
+        tau_t_px2: minimum 2D triangle area of a sample (px^2).
+        tau_d: radius of the 5D neighbourhood graph ([u, v] px and 0.1 * xyz mm) of the spatial-coherence LO.
+        min_inliers: minimum inlier pixels of an accepted instance.
+        sampler: ``"prosac"`` (confidence order blending to uniform) or ``"uniform"``.
+        prosac_start_fraction: PROSAC draws first from this top fraction of the correspondences ...
+        prosac_blend_fraction: ... growing linearly to all of them after this fraction of the iterations.
+        chunk_iterations: iterations per batched step (early stop and LO are checked between chunks).
+        presample_size: correspondences of the pre-scoring subset.
+        candidates_per_chunk: hypotheses per problem and chunk that get the full quality.
+        local_optimization: ``"none"``, ``"lsq"`` (LM on the inliers) or ``"graph"`` (LM on spatially coherent
+            inliers).
+        lo_iterations: inlier re-selection rounds of one local optimisation.
+        lo_max_points: at most this many inliers (a fixed random choice) enter the LM of a local optimisation.
+        spatial_coherence_weight: weight of the neighbourhood term of the ``"graph"`` inlier selection.
+        refine_rounds: EPnP + LM inlier re-selection rounds of the final refinement.
+        refine_iterations: LM iterations per round.
+        reassign: PEARL-like re-assignment of pixels to instances and refit when several were found.
+        seed: seed of the sampler; results are deterministic for a seed.
+
+    Returns:
+        :class:`PoseFitResult`.
+
+    Shape:
+        - points_2d: (B, N, 2), points_3d: (B, N, 3), confidences: (B, N), pixel_ids: (B, N) int64,
+          K: (B, 3, 3), max_instances: (B,) int, valid: (B, N) bool
+        - output: R_m2c (B, I, 3, 3), t_m2c (B, I, 3), score/found/num_inliers (B, I)
+    """
+    sizes = check_shape(points_2d, "points_2d", "B N 2")
+    B, N = sizes["B"], sizes["N"]
+    check_shape(points_3d, "points_3d", f"{B} {N} 3")
+    check_shape(confidences, "confidences", f"{B} {N}")
+    check_shape(pixel_ids, "pixel_ids", f"{B} {N}")
+    check_shape(K, "K", f"{B} 3 3")
+    if not isinstance(max_instances, torch.Tensor):
+        max_instances = torch.as_tensor(max_instances)
+    check_shape(max_instances, "max_instances", f"{B}")
+    if valid is None:
+        valid = torch.ones(B, N, dtype=torch.bool, device=points_2d.device)
+    check_shape(valid, "valid", f"{B} {N}")
+    if not points_2d.is_floating_point() or points_3d.dtype != points_2d.dtype:
+        raise ValueError(f"points_3d: expected the floating dtype of points_2d ({points_2d.dtype}), got "
+                         f"{points_3d.dtype}")
+    if pixel_ids.dtype not in (torch.int64, torch.int32):
+        raise ValueError(f"pixel_ids: expected an integer tensor, got {pixel_ids.dtype}")
+    if max_iterations < 1 or chunk_iterations < 1:
+        raise ValueError(f"max_iterations/chunk_iterations: expected >= 1, got {max_iterations}/{chunk_iterations}")
+    if sampler not in ("prosac", "uniform"):
+        raise ValueError(f"sampler: expected 'prosac' or 'uniform', got {sampler!r}")
+    if local_optimization not in ("none", "lsq", "graph"):
+        raise ValueError(f"local_optimization: expected 'none', 'lsq' or 'graph', got {local_optimization!r}")
+    if tau_r_px <= 0 or truncation <= 0:
+        raise ValueError(f"tau_r_px/truncation: expected > 0, got {tau_r_px}/{truncation}")
+
+    device, dtype = points_2d.device, points_2d.dtype
+    max_inst = max_instances.to(device=device, dtype=torch.long).clamp_min(0)
+    I = max(int(max_inst.max().item()) if B else 1, 1)
+    tau = float(tau_r_px * truncation)
+
+    R_out = torch.eye(3, dtype=dtype, device=device).repeat(B, I, 1, 1)
+    t_out = torch.zeros(B, I, 3, dtype=dtype, device=device)
+    score = torch.zeros(B, I, dtype=dtype, device=device)
+    found = torch.zeros(B, I, dtype=torch.bool, device=device)
+    n_in = torch.zeros(B, I, dtype=torch.long, device=device)
+    n_in_c = torch.zeros(B, I, dtype=torch.long, device=device)
+    iters = torch.zeros(B, I, dtype=torch.long, device=device)
+    if B == 0 or N == 0:
+        return PoseFitResult(R_out, t_out, score, found, n_in, n_in_c, iters)
+
+    # Sanitise: non-finite data and bad intrinsics make correspondences (or whole problems) invalid.
+    K_ok = torch.isfinite(K).all(-1).all(-1) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0) & \
+        (K[:, 2, 0] == 0) & (K[:, 2, 1] == 0) & (K[:, 2, 2] == 1)
+    Ks = torch.where(K_ok[:, None, None], K, torch.eye(3, dtype=dtype, device=device))
+    ok = valid.to(device).bool() & torch.isfinite(points_2d).all(-1) & torch.isfinite(points_3d).all(-1) & \
+        K_ok.unsqueeze(1)
+    conf = torch.where(torch.isfinite(confidences), confidences.to(dtype), torch.zeros_like(points_2d[..., 0]))
+    u = torch.where(ok.unsqueeze(-1), points_2d, torch.zeros_like(points_2d))
+    X = torch.where(ok.unsqueeze(-1), points_3d, torch.zeros_like(points_3d))
+    pix = pixel_ids.to(device=device, dtype=torch.long)
+    pixels = compact_pixel_ids(pix, ok)
+
+    gen = torch.Generator(device="cpu").manual_seed(int(seed))
+    Kinv = torch.linalg.inv(Ks)
+    rays = torch.cat([u, torch.ones_like(u[..., :1])], -1) @ Kinv.transpose(-1, -2)
+    bearings = rays / rays.norm(dim=-1, keepdim=True)
+    X5 = torch.cat([u, 0.1 * X], -1)
+
+    M = min(presample_size, N)
+    subset_keys = torch.rand(B, N, generator=gen).to(device) + (~ok).to(dtype) * 2
+    subset = subset_keys.topk(M, dim=1, largest=False).indices
+    probs = _Problems(u, X, bearings, Ks, torch.empty(0), pixels, subset, torch.empty(0), X5, subset_keys % 1.0)
+
+    active_valid = ok.clone()
+    for k in range(I):
+        todo = (max_inst > k) & ((active_valid.sum(1) >= 4))
+        if not todo.any():
+            break
+        idx = todo.nonzero().squeeze(1)
+        sub = _subset_problems(probs, idx, conf, active_valid)
+        state, extra = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q, tau_t_px2=tau_t_px2,
+                                        tau_d=tau_d, max_iterations=max_iterations, sampler=sampler,
+                                        prosac_start_fraction=prosac_start_fraction,
+                                        prosac_blend_fraction=prosac_blend_fraction,
+                                        chunk_iterations=chunk_iterations,
+                                        candidates_per_chunk=candidates_per_chunk,
+                                        local_optimization=local_optimization, lo_iterations=lo_iterations,
+                                        spatial_coherence_weight=spatial_coherence_weight,
+                                        refine_rounds=refine_rounds, refine_iterations=refine_iterations,
+                                        lo_max_points=lo_max_points, gen=gen)
+        e2 = _errors(state.R.unsqueeze(1), state.t.unsqueeze(1), sub.u, sub.X, sub.K)
+        w = _inlier_weights(e2, sub.pixels, active_valid[idx], tau)[:, 0]
+        npx = _count_inlier_pixels(w.unsqueeze(1), sub.pixels)[:, 0]
+        acc = npx >= min_inliers
+        acc &= torch.isfinite(state.R).all(-1).all(-1) & torch.isfinite(state.t).all(-1) & (state.q > 0)
+        R_out[idx, k] = torch.where(acc[:, None, None], state.R, R_out[idx, k])
+        t_out[idx, k] = torch.where(acc[:, None], state.t, t_out[idx, k])
+        found[idx, k] = acc
+        iters[idx, k] = state.iterations
+        # Remove the whole pixels this instance explains (also its symmetric alternatives there).
+        px_expl = torch.zeros(len(idx), pixels.num_slots + 1, dtype=torch.bool, device=device)
+        px_expl.scatter_reduce_(1, pixels.index[idx], (w > 0) & acc.unsqueeze(1), reduce="amax", include_self=True)
+        explained = torch.gather(px_expl, 1, pixels.index[idx])
+        active_valid[idx] = active_valid[idx] & ~explained
+
+    if reassign and I > 1:
+        _reassign_and_refit(probs, ok, R_out, t_out, found, tau=tau, rounds=refine_rounds,
+                            iterations=refine_iterations)
+
+    # Final scores and inlier counts over all pixels of the problem.
+    e2 = _errors(R_out, t_out, u, X, Ks)
+    q = pose_quality(e2, pixels, tau, ok)
+    w = _inlier_weights(e2, pixels, ok, tau)
+    n_in = _count_inlier_pixels(w, pixels)
+    n_in_c = ((e2 < tau * tau) & ok.unsqueeze(1)).sum(-1)
+    found &= n_in >= min_inliers
+    zero = torch.zeros_like(q)
+    score = torch.where(found, q, zero)
+    R_out = torch.where(found[..., None, None], R_out, torch.eye(3, dtype=dtype, device=device))
+    t_out = torch.where(found[..., None], t_out, torch.zeros_like(t_out))
+    n_in = torch.where(found, n_in, torch.zeros_like(n_in))
+    n_in_c = torch.where(found, n_in_c, torch.zeros_like(n_in_c))
+    return PoseFitResult(R_out, t_out, score, found, n_in, n_in_c, iters)
+
+
+def _subset_problems(p: _Problems, idx: torch.Tensor, conf: torch.Tensor, valid: torch.Tensor) -> _Problems:
+    v = valid[idx]
+    c = torch.where(v, conf[idx], torch.full_like(conf[idx], -float("inf")))
+    order = c.argsort(dim=1, descending=True, stable=True)
+    pixels = PixelIndex(p.pixels.index[idx], p.pixels.num_slots, v.new_zeros(len(idx), dtype=torch.long))
+    # |U| of the remaining pixels: early stop and hypothesis comparison look at what is left to explain.
+    cnt = torch.zeros(len(idx), p.pixels.num_slots + 1, dtype=torch.long, device=v.device)
+    cnt.scatter_reduce_(1, pixels.index, v.long(), reduce="amax", include_self=True)
+    pixels = pixels._replace(num_pixels=cnt[:, :-1].sum(1))
+    subset = p.subset[idx]
+    return _Problems(p.u[idx], p.X[idx], p.bearings[idx], p.K[idx], order, pixels, subset,
+                     torch.gather(v, 1, subset), p.X5[idx], p.rkey[idx])
+
+
+def _sample_triplets(p: _Problems, valid: torch.Tensor, start_iter: int, n: int, max_iterations: int,
+                     sampler: str, f0: float, blend: float, gen: torch.Generator) -> torch.Tensor:
+    """(B, n, 3) correspondence indices; PROSAC draws ranks from a growing top set of the confidence order."""
+    B = valid.shape[0]
+    nvalid = valid.sum(1).to(torch.float64)  # (B,)
+    it = torch.arange(start_iter, start_iter + n, dtype=torch.float64)
+    if sampler == "prosac":
+        frac = (f0 + (1 - f0) * it / max(blend * max_iterations, 1.0)).clamp(max=1.0)
+        pool = torch.maximum(nvalid.cpu().unsqueeze(1) * frac.unsqueeze(0),
+                             torch.minimum(nvalid.cpu(), torch.tensor(8.0)).unsqueeze(1))
+    else:
+        pool = nvalid.cpu().unsqueeze(1).expand(B, n)
+    r = torch.rand(B, n, 3, generator=gen, dtype=torch.float64)
+    ranks = (r * pool.unsqueeze(-1)).floor().long().clamp_min(0)
+    ranks = torch.minimum(ranks, (nvalid.cpu().long() - 1).clamp_min(0)[:, None, None]).to(valid.device)
+    return torch.gather(p.order, 1, ranks.view(B, -1)).view(B, n, 3)
+
+
+def _hypotheses(p: _Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2: float):
+    """P3P poses of the sampled triplets after the degeneracy tests: R (B, 4n, 3, 3), t (B, 4n, 3), ok (B, 4n)."""
+    B, n, _ = tri.shape
+    u3 = _take(p.u, tri)  # (B, n, 3, 2)
+    X3 = _take(p.X, tri)
+    y3 = _take(p.bearings, tri)
+    v3 = _take(valid, tri).all(-1)
+    px3 = _take(p.pixels.index, tri)
+    distinct = (px3[..., 0] != px3[..., 1]) & (px3[..., 0] != px3[..., 2]) & (px3[..., 1] != px3[..., 2])
+    d1, d2 = u3[..., 1, :] - u3[..., 0, :], u3[..., 2, :] - u3[..., 0, :]
+    area2d = 0.5 * (d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]).abs()
+    e1, e2 = X3[..., 1, :] - X3[..., 0, :], X3[..., 2, :] - X3[..., 0, :]
+    cr = _cross(e1, e2).norm(dim=-1)
+    noncollinear = cr > 1e-3 * e1.norm(dim=-1) * e2.norm(dim=-1) + 1e-9
+    good = v3 & distinct & (area2d >= max(tau_t_px2, 1e-6)) & noncollinear
+    sol = solve_p3p(y3, X3)
+    det = torch.linalg.det(sol.R_m2c)
+    ok = sol.valid & good.unsqueeze(-1) & (det > 0.95)
+    return sol.R_m2c.reshape(B, 4 * n, 3, 3), sol.t_m2c.reshape(B, 4 * n, 3), ok.reshape(B, 4 * n)
+
+
+def _lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
+                   w: torch.Tensor, rkey: torch.Tensor, iterations: int, max_points: int | None):
+    """LM on the correspondences with w > 0 only, gathered densely (at most ``max_points`` per pose, picked by the
+    fixed random keys), so the cost follows the inlier count instead of the padded N.
+
+    Shape: R (B, 3, 3), t (B, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3), w (B, N), rkey (B, N)
+    """
+    n = int((w > 0).sum(1).max().item()) if w.numel() else 0
+    if max_points is not None:
+        n = min(n, max_points)
+    n = max(n, 1)
+    order = torch.where(w > 0, rkey, rkey + 2.0).topk(n, dim=1, largest=False).indices
+    lm = refine_pose_lm(R, t, _take(u, order), _take(X, order), K, weights=torch.gather(w, 1, order),
+                        iterations=iterations)
+    return lm.R_m2c, lm.t_m2c
+
+
+def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, tau: float,
+            rounds: int, iterations: int, use_epnp: bool, graph_weight: float | None, tau_d: float,
+            accept_ratio: float, max_points: int | None = None):
+    """Iterated inlier selection + LM from (R, t) (B poses); keeps a result only if q >= accept_ratio * q."""
+    Rb, tb, qb = R, t, q
+    Rc, tc = R, t
+    for r in range(rounds):
+        e2 = _errors(Rc.unsqueeze(1), tc.unsqueeze(1), p.u, p.X, p.K)
+        w = _inlier_weights(e2, p.pixels, valid, tau)[:, 0]
+        if graph_weight is not None:
+            w = _coherent_inliers(p, valid, e2[:, 0], w, tau, tau_d, graph_weight)
+        enough = w.sum(1) >= 6
+        if use_epnp and r == 0:
+            ep = solve_epnp(p.u, p.X, p.K, weights=w)
+            e2e = _errors(ep.R_m2c.unsqueeze(1), ep.t_m2c.unsqueeze(1), p.u, p.X, p.K)
+            qe = pose_quality(e2e, p.pixels, tau, valid)[:, 0]
+            take = ep.valid & enough & (qe > qb)
+            Rc = torch.where(take[:, None, None], ep.R_m2c, Rc)
+            tc = torch.where(take[:, None], ep.t_m2c, tc)
+        Rl, tl = _lm_on_inliers(Rc, tc, p.u, p.X, p.K, w, p.rkey, iterations, max_points)
+        fine = enough & torch.isfinite(Rl).all(-1).all(-1) & torch.isfinite(tl).all(-1)
+        Rc = torch.where(fine[:, None, None], Rl, Rc)
+        tc = torch.where(fine[:, None], tl, tc)
+    e2 = _errors(Rc.unsqueeze(1), tc.unsqueeze(1), p.u, p.X, p.K)
+    qc = pose_quality(e2, p.pixels, tau, valid)[:, 0]
+    take = qc >= accept_ratio * qb
+    return (torch.where(take[:, None, None], Rc, Rb), torch.where(take[:, None], tc, tb), torch.where(take, qc, qb))
+
+
+def _coherent_inliers(p: _Problems, valid: torch.Tensor, e2: torch.Tensor, w: torch.Tensor, tau: float,
+                      tau_d: float, weight: float, max_candidates: int = 1024, k: int = 8,
+                      sweeps: int = 3) -> torch.Tensor:
+    """Spatially coherent inlier labels: a batched mean-field stand-in for GC-RANSAC's s-t graph cut.
+
+    Energy per correspondence: unary ``1 - s`` for inlier and ``s`` for outlier (s the soft support), pairwise
+    Potts term of weight ``weight`` with neighbours in the 5D graph. Only the correspondences within 2x the
+    threshold are candidates (others stay outliers), so the graph stays small.
+    """
+    s = soft_support(e2, 2 * tau) * valid
+    C = min(max_candidates, s.shape[1])
+    cand = s.topk(C, dim=1).indices
+    sc = torch.gather(s, 1, cand)
+    nb, nm = _neighbour_lists(p.X5, valid & (s > 0), cand, tau_d, k)
+    s_in = soft_support(e2, tau) * valid
+    unary = torch.gather(s_in, 1, cand)  # support for "inlier"
+    lab = (torch.gather(w, 1, cand) > 0).to(e2.dtype)
+    nmf = nm.to(e2.dtype)
+    for _ in range(sweeps):
+        nl = torch.gather(lab, 1, nb.reshape(len(cand), -1)).view_as(nmf)
+        agree_in = (nl * nmf).sum(-1)
+        agree_out = ((1 - nl) * nmf).sum(-1)
+        e_in = (1 - unary) + weight * agree_out
+        e_out = unary + weight * agree_in
+        lab = ((e_in < e_out) & (sc > 0)).to(e2.dtype)
+    out = torch.zeros_like(w)
+    out.scatter_(1, cand, lab)
+    # Keep one correspondence per pixel: the best one among the coherent inliers.
+    e2m = torch.where(out > 0, e2, torch.full_like(e2, float("inf")))
+    best = pixel_min(e2m.unsqueeze(1), p.pixels.index, p.pixels.num_slots)[:, 0]
+    return ((out > 0) & (e2m <= torch.gather(best, 1, p.pixels.index))).to(e2.dtype)
+
+
+def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: float, tau_t_px2: float,
+                     tau_d: float, max_iterations: int, sampler: str, prosac_start_fraction: float,
+                     prosac_blend_fraction: float, chunk_iterations: int, candidates_per_chunk: int,
+                     local_optimization: str, lo_iterations: int, spatial_coherence_weight: float,
+                     refine_rounds: int, refine_iterations: int, lo_max_points: int, gen: torch.Generator):
+    B = valid.shape[0]
+    device, dtype = p.u.device, p.u.dtype
+    R_best = torch.eye(3, dtype=dtype, device=device).repeat(B, 1, 1)
+    t_best = torch.zeros(B, 3, dtype=dtype, device=device)
+    q_best = torch.zeros(B, dtype=dtype, device=device)
+    iters = torch.zeros(B, dtype=torch.long, device=device)
+    running = torch.ones(B, dtype=torch.bool, device=device)
+    graph_w = spatial_coherence_weight if local_optimization == "graph" else None
+    start = 0
+    while start < max_iterations and running.any():
+        n = min(chunk_iterations, max_iterations - start)
+        # Random numbers are drawn for every problem, running or not, so a problem's samples do not depend on
+        # which other problems stopped early.
+        tri_all = _sample_triplets(p, valid, start, n, max_iterations, sampler, prosac_start_fraction,
+                                   prosac_blend_fraction, gen)
+        ridx = running.nonzero().squeeze(1)
+        sp = _index_problems(p, ridx)
+        sv = valid[ridx]
+        R, t, ok = _hypotheses(sp, sv, tri_all[ridx], tau_t_px2)
+        # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
+        us, Xs = _take(sp.u, sp.subset), _take(sp.X, sp.subset)
+        vs = torch.gather(sv, 1, sp.subset)
+        e2s = _errors(R, t, us, Xs, sp.K)
+        pre = (soft_support(e2s, tau) * vs.unsqueeze(1)).sum(-1)
+        pre = torch.where(ok, pre, torch.full_like(pre, -1.0))
+        c = min(candidates_per_chunk, pre.shape[1])
+        top = pre.topk(c, dim=1).indices
+        Rc = _take(R, top)
+        tc = _take(t, top)
+        okc = torch.gather(ok, 1, top)
+        e2 = _errors(Rc, tc, sp.u, sp.X, sp.K)
+        qc = pose_quality(e2, sp.pixels, tau, sv)
+        qc = torch.where(okc, qc, torch.full_like(qc, -1.0))
+        qmax, am = qc.max(1)
+        Rn = Rc[torch.arange(len(ridx), device=device), am]
+        tn = tc[torch.arange(len(ridx), device=device), am]
+        improved = qmax > q_best[ridx]
+        Rr = torch.where(improved[:, None, None], Rn, R_best[ridx])
+        tr = torch.where(improved[:, None], tn, t_best[ridx])
+        qr = torch.where(improved, qmax, q_best[ridx])
+        if local_optimization != "none" and improved.any():
+            li = improved.nonzero().squeeze(1)
+            lp = _index_problems(sp, li)
+            Rl, tl, ql = _refine(lp, sv[li], Rr[li], tr[li], qr[li], tau, lo_iterations, 4, False, graph_w,
+                                 tau_d, 1.0 + 1e-9, max_points=lo_max_points)
+            Rr[li], tr[li], qr[li] = Rl, tl, ql
+        R_best[ridx], t_best[ridx], q_best[ridx] = Rr, tr, qr
+        iters[ridx] += n
+        start += n
+        running = running & (q_best < tau_q)
+
+    # Final EPnP + LM refinement of the best hypothesis on its inliers.
+    has = q_best > 0
+    if has.any():
+        hi = has.nonzero().squeeze(1)
+        hp = _index_problems(p, hi)
+        Rf, tf, qf = _refine(hp, valid[hi], R_best[hi], t_best[hi], q_best[hi], tau, refine_rounds,
+                             refine_iterations, True, graph_w, tau_d, 0.9)
+        R_best[hi], t_best[hi], q_best[hi] = Rf, tf, qf
+    return _SearchState(R_best, t_best, q_best, iters), None
+
+
+def _index_problems(p: _Problems, idx: torch.Tensor) -> _Problems:
+    return _Problems(p.u[idx], p.X[idx], p.bearings[idx], p.K[idx], p.order[idx],
+                     PixelIndex(p.pixels.index[idx], p.pixels.num_slots, p.pixels.num_pixels[idx]),
+                     p.subset[idx], p.subset_valid[idx], p.X5[idx], p.rkey[idx])
+
+
+def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, found: torch.Tensor,
+                        tau: float, rounds: int, iterations: int) -> None:
+    """PEARL-like step: every pixel goes to the found instance that explains it best; each instance is refit by
+    LM on its own pixels. Modifies R and t in place."""
+    multi = found.sum(1) >= 2
+    if not multi.any():
+        return
+    idx = multi.nonzero().squeeze(1)
+    u, X, K, v = p.u[idx], p.X[idx], p.K[idx], valid[idx]
+    pixels = PixelIndex(p.pixels.index[idx], p.pixels.num_slots, p.pixels.num_pixels[idx])
+    Rs, ts, fs = R[idx], t[idx], found[idx]
+    I = Rs.shape[1]
+    for _ in range(max(rounds - 1, 1)):
+        e2 = _errors(Rs, ts, u, X, K)
+        e2 = torch.where(fs.unsqueeze(-1), e2, torch.full_like(e2, float("inf")))
+        w = _inlier_weights(e2, pixels, v, tau)  # per instance, best correspondence of each pixel
+        # Pixel error of each instance, then the owner of every pixel.
+        best_pix = pixel_min(e2, pixels.index, pixels.num_slots)  # (b, I, P+1)
+        owner = best_pix.argmin(1)  # (b, P+1)
+        own_c = torch.gather(owner, 1, pixels.index)  # (b, N)
+        mine = own_c.unsqueeze(1) == torch.arange(I, device=u.device).view(1, I, 1)
+        w = w * mine
+        enough = (w.sum(-1) >= 6) & fs
+        flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+        Rn, tn = _lm_on_inliers(flat(Rs), flat(ts), flat(u.unsqueeze(1).expand(-1, I, -1, -1)),
+                                flat(X.unsqueeze(1).expand(-1, I, -1, -1)), flat(K.unsqueeze(1).expand(-1, I, -1, -1)),
+                                flat(w), flat(p.rkey[idx].unsqueeze(1).expand(-1, I, -1)), iterations, None)
+        Rn, tn = Rn.view_as(Rs), tn.view_as(ts)
+        fine = enough & torch.isfinite(Rn).all(-1).all(-1) & torch.isfinite(tn).all(-1)
+        Rs = torch.where(fine[..., None, None], Rn, Rs)
+        ts = torch.where(fine[..., None], tn, ts)
+    R[idx], t[idx] = Rs, ts

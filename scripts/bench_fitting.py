@@ -1,0 +1,357 @@
+"""Benchmark of the batched EPOS fitter against OpenCV and PoseLib on PnP problems with many-to-many
+correspondences (``../shared/bench/README.md`` describes the file format and the peers' figures).
+
+Every method runs in this one process at 4 px and 400 iterations. Several instances per problem are fitted by
+all peers sequentially, removing the whole pixels of each instance's inliers before the next fit (the lesson of
+the bench README); ours does it batched inside :func:`epos_lightning.fitting.fit_poses`. Accuracy uses the
+symmetry-aware MSPD/MSSD with the BOP thresholds, estimates matched greedily by score to the GT instances of
+their problem, recall over all GT instances.
+
+    python scripts/bench_fitting.py [--data PATH] [--fresh 100] [--methods ours,poselib,cv_p3p,cv_usac]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from epos_lightning.fitting import fit_poses
+
+REPO = Path(__file__).resolve().parents[1]
+MSPD_THR = np.arange(5, 55, 5, dtype=np.float64)
+MSSD_THR = np.arange(1, 11, dtype=np.float64) * 0.05
+
+
+@dataclass
+class ProblemSet:
+    name: str
+    K: np.ndarray
+    obj_pts: list[np.ndarray]
+    obj_syms: list[np.ndarray]
+    obj_diam: np.ndarray
+    prob_obj: np.ndarray
+    prob_level: np.ndarray
+    gt: list[tuple[np.ndarray, np.ndarray]]  # per problem: R (M,3,3), t (M,3)
+    corr: list[dict] = field(default_factory=list)  # per problem: uv, xyz, conf, pix
+
+
+def load_npz(path: Path) -> ProblemSet:
+    d = np.load(path)
+    off, goff = d["corr_off"], d["gt_off"]
+    n_obj = len(d["obj_names"])
+    ps = ProblemSet("public", d["K"], [d[f"obj{o}_pts"].astype(np.float64) for o in range(n_obj)],
+                    [d[f"obj{o}_syms"].astype(np.float64) for o in range(n_obj)], d["obj_diam"].astype(np.float64),
+                    d["prob_obj"], d["prob_level"],
+                    [(d["gt_R"][goff[p]:goff[p + 1]], d["gt_t"][goff[p]:goff[p + 1]]) for p in range(len(off) - 1)])
+    for p in range(len(off) - 1):
+        s, e = off[p], off[p + 1]
+        ps.corr.append(dict(uv=d["uv"][s:e].astype(np.float64), xyz=d["xyz"][s:e].astype(np.float64),
+                            conf=d["conf"][s:e].astype(np.float64), pix=d["pix"][s:e].astype(np.int64)))
+    return ps
+
+
+def _rand_rot(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def generate_problems(base: ProblemSet, n: int, seed: int, width: int = 640, height: int = 480) -> ProblemSet:
+    """Fresh problems on the public set's objects: random poses, 1-3 instances, stride-2 pixels of the projected
+    surface samples (nearest sample per pixel, no occlusion reasoning beyond that), 2D/3D noise, every symmetric
+    alternative of a pixel (discrete symmetries, or 8 of the continuous ones), and 10-70% outliers."""
+    rng = np.random.default_rng(seed)
+    K = base.K
+    out = ProblemSet("fresh", K, base.obj_pts, base.obj_syms, base.obj_diam, np.zeros(n, np.int32),
+                     np.empty(n, dtype="<U10"), [])
+    for p in range(n):
+        o = int(rng.integers(len(base.obj_pts)))
+        pts = base.obj_pts[o]
+        syms = base.obj_syms[o]
+        ninst = int(rng.choice([1, 1, 2, 3]))
+        out_frac = float(rng.uniform(0.1, 0.7))
+        sig2, sig3 = float(rng.uniform(0.5, 2.0)), float(rng.uniform(0.5, 3.0))
+        Rs, ts, uv, xyz, pix = [], [], [], [], []
+        used = set()
+        for _ in range(ninst):
+            R = _rand_rot(rng)
+            t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(450, 1100)])
+            Rs.append(R)
+            ts.append(t)
+            # Dense-ish surface samples: jitter the 500 points to fill the silhouette.
+            dense = np.repeat(pts, 8, 0) + rng.normal(size=(len(pts) * 8, 3)) * 3.0
+            Xc = dense @ R.T + t
+            proj = Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+            cell = np.round((proj - 0.5) / 2).astype(int)
+            key = cell[:, 1] * 1000 + cell[:, 0]
+            order = np.argsort(Xc[:, 2])  # nearest first
+            _, first = np.unique(key[order], return_index=True)
+            sel = order[first]
+            for i in sel:
+                cu, cv = cell[i] * 2 + 0.5
+                if not (0 <= cu < width and 0 <= cv < height):
+                    continue
+                pid = int(cv) * width + int(cu)
+                if pid in used:
+                    continue
+                used.add(pid)
+                # The model point that projects to this pixel centre (approximately: the sample's own point).
+                x0 = dense[i]
+                alts = syms if len(syms) <= 8 else syms[rng.choice(len(syms), 8, replace=False)]
+                if rng.random() < out_frac:
+                    for _a in range(int(rng.integers(1, 3))):
+                        uv.append(proj[i] * 0 + [cu, cv])
+                        xyz.append(pts[rng.integers(len(pts))] + rng.normal(size=3) * 5)
+                        pix.append(pid)
+                    continue
+                for S in alts:
+                    # Alternative model point x' with S x' = x, i.e. x' = S^-1 x.
+                    Sinv = np.linalg.inv(S)
+                    xa = Sinv[:3, :3] @ x0 + Sinv[:3, 3]
+                    uv.append(proj[i] + rng.normal(size=2) * sig2)
+                    xyz.append(xa + rng.normal(size=3) * sig3)
+                    pix.append(pid)
+        if not uv:
+            uv, xyz, pix = [[0.0, 0.0]], [[0.0, 0.0, 0.0]], [0]
+        uv, xyz = np.asarray(uv, np.float64), np.asarray(xyz, np.float64)
+        conf = rng.uniform(0.2, 1.0, size=len(uv))
+        out.corr.append(dict(uv=uv, xyz=xyz, conf=conf, pix=np.asarray(pix, np.int64)))
+        out.prob_obj[p] = o
+        out.prob_level[p] = f"fresh_{ninst}"
+        out.gt.append((np.array(Rs), np.array(ts)))
+    return out
+
+
+# --------------------------------------------------------------------------------------------------- metrics
+
+def _mspd_mssd(R_e, t_e, R_g, t_g, pts, syms, K):
+    """Symmetry-aware MSPD (px) and MSSD (mm) of one estimate against one GT pose."""
+    pe = pts @ R_e.T + t_e
+    ue = pe[:, :2] / pe[:, 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    Rg = R_g @ syms[:, :3, :3]  # (S, 3, 3)
+    tg = (R_g @ syms[:, :3, 3:]).squeeze(-1) + t_g
+    pg = np.einsum("sij,nj->sni", Rg, pts) + tg[:, None, :]
+    ug = pg[..., :2] / pg[..., 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    mspd = np.linalg.norm(ug - ue[None], axis=-1).max(-1).min()
+    mssd = np.linalg.norm(pg - pe[None], axis=-1).max(-1).min()
+    return mspd, mssd
+
+
+def evaluate(ps: ProblemSet, estimates: list[list[tuple[np.ndarray, np.ndarray, float]]]):
+    """Recall at the BOP thresholds with greedy matching by score, per problem."""
+    n_gt = sum(len(g[0]) for g in ps.gt)
+    hits_p = np.zeros(len(MSPD_THR))
+    hits_s = np.zeros(len(MSSD_THR))
+    succ_p = succ_s = 0
+    for p, ests in enumerate(estimates):
+        R_g, t_g = ps.gt[p]
+        o = ps.prob_obj[p]
+        diam = ps.obj_diam[o]
+        ests = sorted(ests, key=lambda e: -e[2])
+        if not ests:
+            continue
+        E = np.array([[_mspd_mssd(Re, te, R_g[g], t_g[g], ps.obj_pts[o], ps.obj_syms[o], ps.K)
+                       for g in range(len(R_g))] for Re, te, _ in ests])  # (n_est, n_gt, 2)
+        for which, thrs, hits in ((0, MSPD_THR, hits_p), (1, MSSD_THR * diam, hits_s)):
+            for k, thr in enumerate(list(thrs) + [10.0 if which == 0 else 0.1 * diam]):
+                used = np.zeros(len(R_g), bool)
+                m = 0
+                for e in range(len(ests)):
+                    err = np.where(used, np.inf, E[e, :, which])
+                    g = int(err.argmin())
+                    if err[g] < thr:
+                        used[g] = True
+                        m += 1
+                if k < len(thrs):
+                    hits[k] += m
+                elif which == 0:
+                    succ_p += m
+                else:
+                    succ_s += m
+    return dict(mspd10=succ_p / n_gt, mssd01=succ_s / n_gt, ar_mspd=hits_p.mean() / n_gt,
+                ar_mssd=hits_s.mean() / n_gt)
+
+
+# --------------------------------------------------------------------------------------------------- methods
+
+def _sequential(fit_one, c, n_inst):
+    """Fit n_inst instances one after the other, removing the whole inlier pixels of each."""
+    keep = np.ones(len(c["uv"]), bool)
+    ests = []
+    for _ in range(n_inst):
+        if keep.sum() < 6:
+            break
+        res = fit_one(c["uv"][keep], c["xyz"][keep])
+        if res is None:
+            break
+        R, t, inl, score = res
+        if inl.sum() < 6:
+            break
+        ests.append((R, t, float(score)))
+        pix_in = np.unique(c["pix"][keep][inl])
+        keep &= ~np.isin(c["pix"], pix_in)
+    return ests
+
+
+def run_poselib(ps, tau=4.0, iters=400):
+    import poselib
+
+    K = ps.K
+    cam = {"model": "PINHOLE", "width": 640, "height": 480, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    ropt = {"max_iterations": iters, "min_iterations": min(iters, 100), "max_reproj_error": tau, "success_prob": 0.99}
+
+    def fit_one(uv, xyz):
+        pose, info = poselib.estimate_absolute_pose(uv, xyz, cam, ropt, {})
+        inl = np.asarray(info["inliers"], bool)
+        return np.asarray(pose.R), np.asarray(pose.t), inl, inl.sum()
+
+    return _run_peer(ps, fit_one)
+
+
+def run_opencv(ps, usac: bool, tau=4.0, iters=400):
+    import cv2
+
+    cv2.setNumThreads(1)
+    K = ps.K
+
+    def fit_one(uv, xyz):
+        if len(uv) < 4:
+            return None
+        if usac:
+            params = cv2.UsacParams()
+            params.threshold = tau
+            params.maxIterations = iters
+            params.confidence = 0.99
+            params.sampler = cv2.SAMPLING_UNIFORM
+            params.score = cv2.SCORE_METHOD_MSAC
+            params.loMethod = cv2.LOCAL_OPTIM_INNER_LO
+            params.final_polisher = cv2.LSQ_POLISHER
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, uv, K, None, params=params)
+        else:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, uv, K, None, iterationsCount=iters, reprojectionError=tau,
+                                                     confidence=0.99, flags=cv2.SOLVEPNP_P3P)
+        if not ok or inl is None or len(inl) < 6:
+            return None
+        idx = inl.ravel()
+        if not usac:
+            rvec, tvec = cv2.solvePnPRefineLM(xyz[idx], uv[idx], K, None, rvec, tvec)
+        R, _ = cv2.Rodrigues(rvec)
+        mask = np.zeros(len(uv), bool)
+        mask[idx] = True
+        return R, tvec.ravel(), mask, len(idx)
+
+    return _run_peer(ps, fit_one)
+
+
+def _run_peer(ps, fit_one):
+    ests, times = [], []
+    for p, c in enumerate(ps.corr):
+        t0 = time.perf_counter()
+        ests.append(_sequential(fit_one, c, len(ps.gt[p][0])))
+        times.append(time.perf_counter() - t0)
+    return ests, np.array(times)
+
+
+def run_ours(ps, device="cpu", dtype=torch.float32, bucket_budget=60000, **params):
+    """All problems batched, in buckets of similar size (padding waste stays small)."""
+    n = np.array([len(c["uv"]) for c in ps.corr])
+    order = np.argsort(n)
+    buckets, cur = [], []
+    for p in order:
+        if cur and n[p] * (len(cur) + 1) > bucket_budget:
+            buckets.append(cur)
+            cur = []
+        cur.append(p)
+    if cur:
+        buckets.append(cur)
+    ests = [None] * len(ps.corr)
+    batches = []
+    for b in buckets:
+        N = int(n[b].max())
+        B = len(b)
+        u = np.zeros((B, N, 2))
+        X = np.zeros((B, N, 3))
+        cf = np.zeros((B, N))
+        pix = np.zeros((B, N), np.int64)
+        v = np.zeros((B, N), bool)
+        for i, p in enumerate(b):
+            c = ps.corr[p]
+            m = len(c["uv"])
+            u[i, :m], X[i, :m], cf[i, :m], pix[i, :m], v[i, :m] = c["uv"], c["xyz"], c["conf"], c["pix"], True
+        kw = dict(dtype=dtype, device=device)
+        batches.append((b, torch.tensor(u, **kw), torch.tensor(X, **kw), torch.tensor(cf, **kw),
+                        torch.tensor(pix, device=device), torch.tensor(ps.K, **kw).expand(B, 3, 3),
+                        torch.tensor([len(ps.gt[p][0]) for p in b], device=device), torch.tensor(v, device=device)))
+    if device != "cpu":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    results = []
+    for b, u, X, cf, pix, K, mi, v in batches:
+        results.append((b, fit_poses(u, X, cf, pix, K, mi, v, **params)))
+    if device != "cpu":
+        torch.cuda.synchronize()
+    total = time.perf_counter() - t0
+    for b, r in results:
+        R, t, s, f = (x.cpu().double().numpy() if x.is_floating_point() else x.cpu().numpy()
+                      for x in (r.R_m2c, r.t_m2c, r.score, r.found))
+        for i, p in enumerate(b):
+            ests[p] = [(R[i, k], t[i, k], s[i, k]) for k in range(R.shape[1]) if f[i, k]]
+    return ests, total
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "bench" / "pnp_public.npz")
+    ap.add_argument("--fresh", type=int, default=100, help="number of freshly generated problems (0: none)")
+    ap.add_argument("--fresh-seed", type=int, default=123)
+    ap.add_argument("--methods", default="ours,poselib,cv_p3p,cv_usac")
+    ap.add_argument("--ours-variants", default="lsq", help="comma list of local_optimization values for ours")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    sets = [load_npz(args.data)]
+    if args.fresh:
+        sets.append(generate_problems(sets[0], args.fresh, args.fresh_seed))
+    methods = args.methods.split(",")
+    for ps in sets:
+        rows = []
+        ref_total = None
+        if "poselib" in methods:
+            ests, times = run_poselib(ps)
+            ref_total = times.sum()
+            rows.append(("poselib_400", evaluate(ps, ests), np.median(times), times.sum()))
+        if "cv_p3p" in methods:
+            ests, times = run_opencv(ps, usac=False)
+            rows.append(("cv_p3p_lm", evaluate(ps, ests), np.median(times), times.sum()))
+        if "cv_usac" in methods:
+            ests, times = run_opencv(ps, usac=True)
+            rows.append(("cv_usac_msac_lo", evaluate(ps, ests), np.median(times), times.sum()))
+        if "ours" in methods:
+            devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+            for dev in devices:
+                for lo in args.ours_variants.split(","):
+                    run_ours(ps, device=dev, local_optimization=lo)  # warm-up (allocator, kernels)
+                    ests, total = run_ours(ps, device=dev, local_optimization=lo)
+                    rows.append((f"ours_{lo}_{dev}", evaluate(ps, ests), float("nan"), total))
+        print(f"\n## {ps.name}: {len(ps.corr)} problems, {sum(len(g[0]) for g in ps.gt)} GT instances, "
+              f"torch threads {torch.get_num_threads()}")
+        print("| method | MSPD<10px | MSSD<0.1d | AR_MSPD | AR_MSSD | time med ms | time total s | time / PoseLib |")
+        print("|---|---|---|---|---|---|---|---|")
+        for name, m, med, tot in rows:
+            ratio = f"{tot / ref_total:.2f}" if ref_total else "-"
+            med_s = "batched" if np.isnan(med) else f"{1e3 * med:.2f}"
+            print(f"| {name} | {m['mspd10']:.3f} | {m['mssd01']:.3f} | {m['ar_mspd']:.3f} | {m['ar_mssd']:.3f} | "
+                  f"{med_s} | {tot:.2f} | {ratio} |")
+
+
+if __name__ == "__main__":
+    main()
