@@ -107,6 +107,15 @@ class EposModule(LightningModule):
                 raise ValueError("fragment_sizes: expected positive sizes in mm")
         self.register_buffer("fragment_sizes_mm", sizes)
 
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint trained for another object set, fragment count or backbone, naming the setting."""
+        saved = checkpoint.get("hyper_parameters", {})
+        for key in ("num_objects", "num_fragments", "backbone"):
+            if key in saved and saved[key] != self.hparams[key]:
+                raise ValueError(f"checkpoint: model.{key} is {saved[key]!r} in the checkpoint but "
+                                 f"{self.hparams[key]!r} in this model (a checkpoint of a different object set, "
+                                 "fragment count or backbone)")
+
     # -- forward ---------------------------------------------------------------------------------------------
     def forward(self, image: torch.Tensor) -> EposSparseOutput:
         """Inference path: fragment heads only for objects above ``tau_a``."""

@@ -90,6 +90,9 @@ def epos_loss(
 
     b, _, i, j = output.index.unbind(1)
     gt_frag = frag_label[b, i, j]
+    if P and bool(((gt_frag < 0) | (gt_frag >= n)).any()):
+        raise ValueError(f"frag_label: expected fragment indices 0..{n - 1} at foreground pixels, "
+                         f"got range {int(gt_frag.min())}..{int(gt_frag.max())}")
     frag = F.cross_entropy(output.frag_logits, gt_frag, reduction="sum") / max(P, 1)
 
     rows = torch.arange(P, device=gt_frag.device)

@@ -142,3 +142,11 @@ def test_inference_forward_and_checkpoint_keeps_fragment_sizes(tmp_path):
     fresh = _module()
     fresh.load_state_dict(torch.load(path, weights_only=True)["state_dict"])
     torch.testing.assert_close(fresh.fragment_sizes_mm, model.fragment_sizes_mm)
+
+
+def test_checkpoint_of_other_object_set_is_refused():
+    model = _module()
+    ckpt = {"hyper_parameters": {"num_objects": M + 1, "num_fragments": N, "backbone": "mobilenet_v3_large"}}
+    with pytest.raises(ValueError, match="num_objects"):
+        model.on_load_checkpoint(ckpt)
+    model.on_load_checkpoint({"hyper_parameters": dict(model.hparams)})

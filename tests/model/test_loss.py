@@ -128,3 +128,11 @@ def test_pixel_metrics_hand_case():
     assert met.coord_err_mm and met.coord_err.item() == pytest.approx(100 / 3)
     met2 = pixel_metrics(EposSparseOutput(obj_logits, index, frag_logits, pred), obj_label, frag_label, gt)
     assert not met2.coord_err_mm and met2.coord_err.item() == pytest.approx(5 / 3)
+
+
+def test_fragment_label_out_of_range():
+    label = torch.tensor([[[1, 0]]])
+    out = EposSparseOutput(torch.randn(1, 2, 1, 2), foreground_index(label, 1), torch.randn(1, 4),
+                           torch.randn(1, 4, 3))
+    with pytest.raises(ValueError, match="frag_label"):
+        epos_loss(out, label, torch.tensor([[[4, 0]]]), torch.zeros(1, 1, 2, 3))
