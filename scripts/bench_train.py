@@ -114,7 +114,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--steps", type=int, default=3, help="timed steps after one warm-up step (median reported)")
     p.add_argument("--fg-fraction", type=float, default=0.25)
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (0: torch default; use 1 on a machine shared with other jobs, where "
+                        "oversubscribed OpenMP threads make steps several times slower)")
     p.add_argument("--demo-height", type=int, default=240)
     p.add_argument("--demo-width", type=int, default=320)
     p.add_argument("--demo-batch", type=int, default=4)
@@ -129,7 +131,8 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(run_single(args)))
         return
 
-    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU ({torch.get_num_threads()} threads)"
+    threads = args.threads or torch.get_num_threads()
+    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU ({threads} threads)"
     mem = "peak CUDA memory allocated" if args.device.startswith("cuda") else "peak RSS"
     print(f"# bench_train: {args.backbone}, n={args.fragments}, {args.height}x{args.width}, batch {args.batch}, "
           f"{device_name}, fg fraction {args.fg_fraction}, median of {args.steps} steps")

@@ -52,6 +52,8 @@ class EposModule(LightningModule):
         frozen_stages: backbone stages (0..5) without gradient.
         fragment_sizes: optional (m, n) fragment sizes h in mm (a nested list or a tensor), for the coordinate
             error in mm; stored as the buffer ``fragment_sizes_mm`` (NaN when unknown), not as a hyper-parameter.
+        fragment_centers: optional (m, n, 3) fragment centres g in mm (model frame), for the inference path's
+            3D points ``g + h * r``; stored as the buffer ``fragment_centers_mm`` (NaN when unknown).
         lambda1, lambda2, huber_delta: loss weights and Huber delta (paper: 1, 100, 1).
         optimizer: ``"sgd"`` (momentum, the authors' code), ``"adam"`` or ``"adamw"``.
         lr: base learning rate (paper: 1e-4).
@@ -75,6 +77,7 @@ class EposModule(LightningModule):
         freeze_bn: bool = True,
         frozen_stages: int = 0,
         fragment_sizes: list[list[float]] | None = None,
+        fragment_centers: list[list[list[float]]] | None = None,
         lambda1: float = 1.0,
         lambda2: float = 100.0,
         huber_delta: float = 1.0,
@@ -95,7 +98,7 @@ class EposModule(LightningModule):
             raise ValueError(f"head_mode: expected 'gathered' or 'full', got {head_mode!r}")
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps!r}")
-        self.save_hyperparameters(ignore=["fragment_sizes"])
+        self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
         self.net = EposNet(num_objects, num_fragments, backbone=backbone, weights=backbone_weights,
                            freeze_bn=freeze_bn, frozen_stages=frozen_stages)
         if fragment_sizes is None:
@@ -106,6 +109,14 @@ class EposModule(LightningModule):
             if not bool((sizes > 0).all()):
                 raise ValueError("fragment_sizes: expected positive sizes in mm")
         self.register_buffer("fragment_sizes_mm", sizes)
+        if fragment_centers is None:
+            centers = torch.full((num_objects, num_fragments, 3), float("nan"))
+        else:
+            centers = torch.as_tensor(fragment_centers, dtype=torch.float32).detach().clone()
+            check_shape(centers, "fragment_centers", f"{num_objects} {num_fragments} 3")
+            if not bool(torch.isfinite(centers).all()):
+                raise ValueError("fragment_centers: expected finite coordinates in mm")
+        self.register_buffer("fragment_centers_mm", centers)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint trained for another object set, fragment count or backbone, naming the setting."""

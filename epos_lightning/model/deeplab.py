@@ -122,13 +122,13 @@ def gather_dense(output: EposOutput, index: torch.Tensor) -> EposSparseOutput:
 class _Backbone(nn.Module):
     """A torchvision backbone split into stages; returns the stride-4 and the encoder features."""
 
-    def __init__(self, name: str, weights: str | os.PathLike | None):
+    def __init__(self, name: str, state: dict[str, torch.Tensor] | None = None, source: str = ""):
         super().__init__()
         if name in ("resnet50", "resnet101"):
             builder = resnet50 if name == "resnet50" else resnet101
             net = builder(weights=None, replace_stride_with_dilation=[False, True, True])
-            if weights is not None:
-                _load_backbone_weights(net, weights)
+            if state is not None:
+                _load_backbone_weights(net, state, source)
             self.stages = nn.ModuleList([
                 nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool),  # stride 4 (with the pool)
                 net.layer1,  # stride 4, 256 ch: the low-level feature
@@ -139,8 +139,8 @@ class _Backbone(nn.Module):
             self.low_stage, self.low_channels, self.out_channels, self.output_stride = 1, 256, 2048, 8
         elif name == "mobilenet_v3_large":
             net = mobilenet_v3_large(weights=None, dilated=True)
-            if weights is not None:
-                _load_backbone_weights(net, weights)
+            if state is not None:
+                _load_backbone_weights(net, state, source)
             f = net.features
             self.stages = nn.ModuleList([
                 f[0:2],  # stride 2
@@ -162,13 +162,8 @@ class _Backbone(nn.Module):
         return low, x
 
 
-def _load_backbone_weights(net: nn.Module, path: str | os.PathLike) -> None:
-    """Load a local state dict into a torchvision backbone.
-
-    Accepts a torchvision classification checkpoint (classifier keys are ignored), a torchvision segmentation
-    checkpoint (keys under ``backbone.``), or a dict holding one of these under ``state_dict``/``model``.
-    Every backbone parameter must be found; otherwise a ``ValueError`` names the file and what is missing.
-    """
+def _read_weights(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """Read a local state dict (optionally wrapped under ``state_dict`` or ``model``); never downloads."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"weights: file not found: {path!r} (weights are never downloaded; pass a local file)")
@@ -176,17 +171,31 @@ def _load_backbone_weights(net: nn.Module, path: str | os.PathLike) -> None:
     for key in ("state_dict", "model"):
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]
+    if not isinstance(state, dict):
+        raise ValueError(f"weights: {path!r} does not hold a state dict")
+    return state
+
+
+def _load_backbone_weights(net: nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
+    """Load a state dict into a torchvision backbone.
+
+    Accepts a torchvision classification checkpoint (classifier keys are ignored) or a torchvision segmentation
+    checkpoint (keys under ``backbone.``; for MobileNetV3 these lack the ``features.`` prefix). Every backbone
+    tensor must be found with its shape; otherwise a ``ValueError`` names the file and what is wrong.
+    """
     if any(k.startswith("backbone.") for k in state):
         state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+        if hasattr(net, "features") and not any(k.startswith("features.") for k in state):
+            state = {"features." + k: v for k, v in state.items()}
     own = net.state_dict()
-    # torchvision's segmentation backbones hold only the feature layers; classifier heads are not needed.
+    # The classifier of a classification network is not part of the backbone.
     needed = [k for k in own if not k.startswith(("fc.", "classifier."))]
     missing = [k for k in needed if k not in state]
     if missing:
-        raise ValueError(f"weights: {path!r} lacks {len(missing)} backbone tensors, e.g. {missing[:3]}")
+        raise ValueError(f"weights: {source!r} lacks {len(missing)} backbone tensors, e.g. {missing[:3]}")
     bad = [k for k in needed if state[k].shape != own[k].shape]
     if bad:
-        raise ValueError(f"weights: {path!r} has tensors of the wrong shape, e.g. {bad[0]}: "
+        raise ValueError(f"weights: {source!r} has tensors of the wrong shape, e.g. {bad[0]}: "
                          f"{tuple(state[bad[0]].shape)} vs {tuple(own[bad[0]].shape)}")
     net.load_state_dict({k: state[k] for k in needed}, strict=False)
 
@@ -203,7 +212,9 @@ class EposNet(nn.Module):
         num_fragments: n, fragments per object.
         backbone: ``"resnet50"``, ``"resnet101"`` (output stride 8, ASPP rates 12/24/36) or
             ``"mobilenet_v3_large"`` (dilated, output stride 16, ASPP rates 6/12/18).
-        weights: optional local file with backbone weights (see :func:`_load_backbone_weights`); never downloaded.
+        weights: optional local file: a torchvision classification state dict of the backbone, or a torchvision
+            DeepLabv3 state dict (backbone and ASPP are loaded); see :func:`_load_backbone_weights`. Never
+            downloaded; the heads and the decoder always start fresh.
         freeze_bn: keep every batch-norm layer in eval mode (running statistics frozen) while its affine
             parameters stay trainable, as in the paper's training.
         frozen_stages: number of backbone stages (0..5) whose parameters get no gradient; stage 0 is the stem,
@@ -240,12 +251,21 @@ class EposNet(nn.Module):
 
         self.register_buffer("pixel_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        self.backbone = _Backbone(backbone, weights)
+        state = _read_weights(weights) if weights is not None else None
+        self.backbone = _Backbone(backbone, state, os.fspath(weights) if weights is not None else "")
         scale = 8 / self.backbone.output_stride
         rates = tuple(max(1, round(r * scale)) for r in _ASPP_RATES_OS8)
         self.aspp_rates = rates
         self.aspp = ASPP(self.backbone.out_channels, rates, out_channels=256)
         self.aspp.project[3].p = aspp_dropout
+        if state is not None and any(k.startswith("classifier.0.convs.") for k in state):
+            # A torchvision DeepLabv3 checkpoint (e.g. COCO-trained) also initialises the ASPP, the closest analogue
+            # of the original's DeepLab initialisation; its rates do not change the tensor shapes.
+            aspp_state = {k[len("classifier.0."):]: v for k, v in state.items() if k.startswith("classifier.0.")}
+            try:
+                self.aspp.load_state_dict(aspp_state)
+            except RuntimeError as e:
+                raise ValueError(f"weights: {os.fspath(weights)!r} has an ASPP that does not fit: {e}") from e
         self.low_proj = _conv_bn_relu(self.backbone.low_channels, 48, 1)
         self.decoder = nn.Sequential(_conv_bn_relu(256 + 48, 256, 3), _conv_bn_relu(256, 256, 3))
 

@@ -121,6 +121,8 @@ def test_bad_arguments_and_batch():
         _module(optimizer="rmsprop")
     with pytest.raises(ValueError, match="fragment_sizes"):
         _module(fragment_sizes=[[1.0] * N])
+    with pytest.raises(ValueError, match="fragment_centers"):
+        _module(fragment_centers=torch.zeros(M, N, 2))
     with pytest.raises(ValueError, match="backbone"):
         EposModule(num_objects=M, num_fragments=N, backbone="vgg16")
     model = _module()
@@ -133,7 +135,8 @@ def test_bad_arguments_and_batch():
 
 
 def test_inference_forward_and_checkpoint_keeps_fragment_sizes(tmp_path):
-    model = _module(fragment_sizes=[[float(k * N + j + 1) for j in range(N)] for k in range(M)]).eval()
+    model = _module(fragment_sizes=[[float(k * N + j + 1) for j in range(N)] for k in range(M)],
+                    fragment_centers=torch.randn(M, N, 3)).eval()
     with torch.no_grad():
         out = model(torch.rand(1, 3, H, W))
     assert out.frag_logits.shape[1] == N and out.index.shape[1] == 4
@@ -142,6 +145,7 @@ def test_inference_forward_and_checkpoint_keeps_fragment_sizes(tmp_path):
     fresh = _module()
     fresh.load_state_dict(torch.load(path, weights_only=True)["state_dict"])
     torch.testing.assert_close(fresh.fragment_sizes_mm, model.fragment_sizes_mm)
+    torch.testing.assert_close(fresh.fragment_centers_mm, model.fragment_centers_mm)
 
 
 def test_checkpoint_of_other_object_set_is_refused():

@@ -61,6 +61,15 @@ def test_local_weights_file(tmp_path):
     torch.save({"backbone." + k: v for k, v in ref.state_dict().items()}, seg)
     net2 = EposNet(2, 4, backbone=MOBILE, weights=seg)
     assert torch.equal(net2.backbone.stages[2][0].block[0][0].weight, ref.features[4].block[0][0].weight)
+    # a torchvision DeepLabv3 checkpoint: backbone (keys without "features.") and ASPP
+    from torchvision.models.segmentation import deeplabv3_mobilenet_v3_large
+
+    dl = deeplabv3_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=3, aux_loss=False)
+    dl_path = tmp_path / "deeplab.pth"
+    torch.save(dl.state_dict(), dl_path)
+    net3 = EposNet(2, 4, backbone=MOBILE, weights=dl_path)
+    assert torch.equal(net3.backbone.stages[0][0][0].weight, dl.backbone["0"][0].weight)
+    assert torch.equal(net3.aspp.project[0].weight, dl.classifier[0].project[0].weight)
     bad = tmp_path / "bad.pth"
     torch.save({"features.0.0.weight": ref.features[0][0].weight}, bad)
     with pytest.raises(ValueError, match="lacks"):
