@@ -1,0 +1,162 @@
+"""``EposDataModule``: objects, fragments and the train/val datasets behind one LightningDataModule.
+
+The objects are the procedural set or a BOP ``models`` folder; their fragments are computed once and cached on
+disk. Training data is synthetic (rendered on the fly) or a BOP split; validation likewise. Photometric
+augmentation runs on the batch's device after transfer (``on_after_batch_transfer``), during training only. The
+object and fragment counts are exposed as properties for LightningCLI ``link_arguments``.
+
+This and ``lit/`` are the only places outside ``cli.py`` that import lightning.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader
+
+from epos_lightning.data.augment import PhotometricAugmentation
+from epos_lightning.data.datasets import BopScenes, SyntheticScenes
+from epos_lightning.objects.fragments import Fragments, load_or_compute_fragments
+from epos_lightning.objects.model import ObjectModel, load_models
+from epos_lightning.objects.procedural import procedural_objects
+
+
+class EposDataModule(L.LightningDataModule):
+    """Data for EPOS training and validation.
+
+    Args:
+        objects: ``"procedural"`` or a BOP models folder (``obj_XXXXXX.ply`` + ``models_info.json``).
+        object_ids: BOP obj_ids to use (default: all in the folder).
+        num_fragments: fragments per object (the paper: 64).
+        image_width, image_height: input size in px (BOP images are resized to it); stride: output stride.
+        train_source: ``"synthetic"`` or a BOP dataset folder; train_split: its split.
+        val_source: ``"synthetic"``, a BOP dataset folder, or None for no validation; val_split: its split.
+        train_samples: synthetic images per epoch; val_samples: synthetic validation images (or a cap on BOP ones).
+        objects_per_image, distance_mm: synthetic scene ranges.
+        augment: photometric augmentation of training batches (kornia), with its strengths below.
+        use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
+        fragment_cache_dir: where fragments are cached (default ``~/.cache/epos_lightning/fragments``).
+    """
+
+    def __init__(self, objects: str = "procedural", object_ids: list[int] | None = None, num_fragments: int = 64,
+                 image_width: int = 640, image_height: int = 480, stride: int = 4,
+                 train_source: str = "synthetic", train_split: str = "train_pbr",
+                 val_source: str | None = "synthetic", val_split: str = "test",
+                 train_samples: int = 1000, val_samples: int = 20, objects_per_image: tuple[int, int] = (1, 5),
+                 distance_mm: tuple[float, float] = (400.0, 1200.0), batch_size: int = 4, num_workers: int = 2,
+                 persistent_workers: bool = True, augment: bool = True, brightness: float = 0.3,
+                 contrast: float = 0.3, saturation: float = 0.3, hue: float = 0.05, noise_std: float = 0.03,
+                 max_blur_sigma: float = 1.5, use_masks_visib: bool = False, max_instances: int = 16,
+                 min_visib_fract: float = 0.1, seed: int = 0, fragment_cache_dir: str | None = None):
+        super().__init__()
+        if num_fragments < 1:
+            raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size: expected a positive integer, got {batch_size}")
+        self.save_hyperparameters()
+        self.objects = objects
+        self.object_ids = object_ids
+        self.num_fragments_ = int(num_fragments)
+        self.image_width, self.image_height, self.stride = image_width, image_height, stride
+        self.train_source, self.train_split = train_source, train_split
+        self.val_source, self.val_split = val_source, val_split
+        self.train_samples, self.val_samples = train_samples, val_samples
+        self.objects_per_image, self.distance_mm = tuple(objects_per_image), tuple(distance_mm)
+        self.batch_size, self.num_workers = batch_size, num_workers
+        self.persistent_workers = persistent_workers and num_workers > 0
+        self.use_masks_visib, self.max_instances = use_masks_visib, max_instances
+        self.min_visib_fract, self.seed = min_visib_fract, seed
+        self.fragment_cache_dir = fragment_cache_dir
+        self.augmentation = PhotometricAugmentation(brightness, contrast, saturation, hue,
+                                                    (0.1, max(max_blur_sigma, 0.1)), 0.5, noise_std, 0.5) \
+            if augment else None
+        self.train_set = self.val_set = None
+
+    # ----- objects and fragments (available before setup, for argument linking) -----
+    @cached_property
+    def models(self) -> list[ObjectModel]:
+        if self.objects == "procedural":
+            models = procedural_objects()
+            if self.object_ids is not None:
+                known = {m.obj_id for m in models}
+                bad = sorted(set(self.object_ids) - known)
+                if bad:
+                    raise ValueError(f"object_ids: {bad} are not procedural objects (known: {sorted(known)})")
+                models = [m for m in models if m.obj_id in self.object_ids]
+            return models
+        return load_models(self.objects, self.object_ids)
+
+    @cached_property
+    def fragments(self) -> list[Fragments]:
+        return [load_or_compute_fragments(m.vertices, self.num_fragments_, self.fragment_cache_dir)
+                for m in self.models]
+
+    @property
+    def num_objects(self) -> int:
+        return len(self.models)
+
+    @property
+    def num_fragments(self) -> int:
+        return self.num_fragments_
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return [m.obj_id for m in self.models]
+
+    @property
+    def fragment_centers(self) -> torch.Tensor:
+        """(m, n, 3) fragment centres in mm."""
+        return torch.stack([f.centers for f in self.fragments])
+
+    @property
+    def fragment_sizes(self) -> torch.Tensor:
+        """(m, n) fragment sizes in mm."""
+        return torch.stack([f.sizes for f in self.fragments])
+
+    # ----- datasets -----
+    def _dataset(self, source: str, split: str, samples: int, seed: int):
+        common = dict(width=self.image_width, height=self.image_height, stride=self.stride,
+                      max_instances=self.max_instances, min_visib_fract=self.min_visib_fract)
+        if source == "synthetic":
+            return SyntheticScenes(self.models, self.fragments, num_samples=samples,
+                                   objects_per_image=self.objects_per_image, distance_mm=self.distance_mm,
+                                   seed=seed, **common)
+        ds = BopScenes(source, self.models, self.fragments, split=split, use_masks_visib=self.use_masks_visib,
+                       **common)
+        if samples and samples < len(ds):
+            ds.keys = ds.keys[:samples]
+        return ds
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit") and self.train_set is None:
+            self.train_set = self._dataset(self.train_source, self.train_split, self.train_samples, self.seed)
+        if stage in (None, "fit", "validate") and self.val_set is None and self.val_source is not None:
+            # A different seed stream keeps synthetic validation scenes apart from training scenes.
+            self.val_set = self._dataset(self.val_source, self.val_split, self.val_samples, self.seed + 10_000)
+
+    def _loader(self, ds, shuffle: bool) -> DataLoader:
+        # Workers are spawned, not forked: a process that already holds a GL context (the main process renders
+        # pose overlays) makes forked workers hang when they open their own.
+        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, num_workers=self.num_workers,
+                          persistent_workers=self.persistent_workers, pin_memory=torch.cuda.is_available(),
+                          drop_last=shuffle and len(ds) >= self.batch_size,
+                          multiprocessing_context="spawn" if self.num_workers > 0 else None)
+
+    def train_dataloader(self) -> DataLoader:
+        if self.train_set is None:
+            self.setup("fit")
+        return self._loader(self.train_set, shuffle=True)
+
+    def val_dataloader(self) -> DataLoader | list:
+        if self.val_set is None:
+            self.setup("validate")
+        return [] if self.val_set is None else self._loader(self.val_set, shuffle=False)
+
+    def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
+        trainer = getattr(self, "trainer", None)
+        if self.augmentation is not None and trainer is not None and trainer.training:
+            batch = dict(batch)
+            batch["image"] = self.augmentation(batch["image"])
+        return batch

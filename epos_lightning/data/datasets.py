@@ -1,0 +1,161 @@
+"""Training and validation samples with ground-truth maps rendered on the fly.
+
+``SyntheticScenes``: k random objects in random poses in front of the camera (mutual occlusion, random lighting,
+procedural backgrounds), a pure function of (seed, index). ``BopScenes``: images and GT poses of a BOP split, the
+GT maps rendered from the poses (optionally intersected with BOP ``mask_visib``), images resized to the configured
+size with K adjusted. Both return the same sample dict (batch-first after collation):
+
+    image (3, H, W) float32 in [0, 1]; K (3, 3) float32 (input resolution)
+    obj_label (h, w) int64 (0 = background, k + 1 = object index k); frag_label (h, w) int64
+    frag_coords (h, w, 3) float32; gt_obj (I,) int64 (-1 = padding); gt_R (I, 3, 3); gt_t (I, 3) mm
+    gt_valid (I,) bool; gt_visib (I,) float32; scene_id, im_id int64
+
+with h = H // stride, w = W // stride and I = ``max_instances``. The renderer lives in the dataset but opens its
+GL context lazily in whichever process (DataLoader worker) renders first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from epos_lightning.bop.dataset import BopDataset
+from epos_lightning.data.synthesize import render_scene
+from epos_lightning.objects.fragments import Fragments
+from epos_lightning.objects.model import ObjectModel
+from epos_lightning.render.gt_maps import render_gt_maps
+from epos_lightning.render.renderer import Instance, Renderer
+
+
+def default_intrinsics(width: int, height: int, focal_px: float | None = None) -> np.ndarray:
+    """A pinhole K with the principal point at the image centre; the default focal length keeps the field of view
+    of the LM-O/T-LESS Kinect-like cameras (572 px at 640 px width)."""
+    f = 572.4 * width / 640.0 if focal_px is None else float(focal_px)
+    return np.array([[f, 0.0, width / 2.0 - 0.5], [0.0, f, height / 2.0 - 0.5], [0.0, 0.0, 1.0]])
+
+
+class _GTDataset(Dataset):
+    def __init__(self, models: list[ObjectModel], fragments: list[Fragments], width: int, height: int,
+                 stride: int, max_instances: int, min_visib_fract: float):
+        if len(models) != len(fragments):
+            raise ValueError(f"fragments: expected one entry per model ({len(models)}), got {len(fragments)}")
+        if width % stride or height % stride:
+            raise ValueError(f"image size {width}x{height} must be divisible by the stride {stride}")
+        self.models = models
+        self.fragments = fragments
+        self.width, self.height, self.stride = int(width), int(height), int(stride)
+        self.max_instances = int(max_instances)
+        self.min_visib_fract = float(min_visib_fract)
+        self.renderer = Renderer([m.mesh for m in models])
+
+    def _sample(self, rgb: np.ndarray, K: np.ndarray, instances: list[Instance], visib_fract=None, masks=None,
+                scene_id: int = -1, im_id: int = -1) -> dict[str, torch.Tensor]:
+        if len(instances) > self.max_instances:
+            raise ValueError(f"max_instances: image (scene {scene_id}, im {im_id}) has {len(instances)} instances, "
+                             f"more than max_instances={self.max_instances}")
+        gt = render_gt_maps(self.renderer, K, instances, self.fragments, self.width, self.height, self.stride,
+                            self.min_visib_fract, visib_fract, masks)
+        n, I = len(instances), self.max_instances
+        gt_obj = torch.full((I,), -1, dtype=torch.int64)
+        gt_R = torch.eye(3).repeat(I, 1, 1)
+        gt_t = torch.zeros(I, 3)
+        for k, inst in enumerate(instances):
+            gt_obj[k] = inst.obj_index
+            gt_R[k] = torch.as_tensor(np.asarray(inst.R_m2c, dtype=np.float32))
+            gt_t[k] = torch.as_tensor(np.asarray(inst.t_m2c, dtype=np.float32))
+        gt_visib = torch.zeros(I)
+        gt_visib[:n] = gt.visib_fract
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0),
+            "K": torch.as_tensor(K, dtype=torch.float32),
+            "obj_label": gt.obj_label, "frag_label": gt.frag_label, "frag_coords": gt.frag_coords,
+            "gt_obj": gt_obj, "gt_R": gt_R, "gt_t": gt_t, "gt_valid": gt_obj >= 0, "gt_visib": gt_visib,
+            "scene_id": torch.tensor(scene_id), "im_id": torch.tensor(im_id),
+        }
+
+
+class SyntheticScenes(_GTDataset):
+    """``num_samples`` random scenes of the given objects, deterministic per (seed, index).
+
+    Args:
+        objects_per_image: (min, max) number of instances per image.
+        distance_mm: (min, max) camera distance of the object origins.
+        focal_px: focal length; default: 572.4 px scaled to the width.
+    """
+
+    def __init__(self, models: list[ObjectModel], fragments: list[Fragments], num_samples: int = 1000,
+                 width: int = 640, height: int = 480, stride: int = 4, objects_per_image: tuple[int, int] = (1, 5),
+                 distance_mm: tuple[float, float] = (400.0, 1200.0), focal_px: float | None = None, seed: int = 0,
+                 max_instances: int = 16, min_visib_fract: float = 0.1, repeat_objects: bool = False):
+        super().__init__(models, fragments, width, height, stride, max_instances, min_visib_fract)
+        if not 1 <= objects_per_image[0] <= objects_per_image[1] <= max_instances:
+            raise ValueError(f"objects_per_image: need 1 <= min <= max <= max_instances, got {objects_per_image}")
+        self.num_samples = int(num_samples)
+        self.objects_per_image = objects_per_image
+        self.distance_mm = distance_mm
+        self.K = default_intrinsics(width, height, focal_px)
+        self.seed = int(seed)
+        self.repeat_objects = repeat_objects
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        if not 0 <= index < self.num_samples:
+            raise IndexError(index)
+        rng = np.random.default_rng([self.seed, index])
+        n = int(rng.integers(self.objects_per_image[0], self.objects_per_image[1] + 1))
+        scene = render_scene(self.renderer, rng, self.K, self.width, self.height, n, self.distance_mm,
+                             self.repeat_objects)
+        return self._sample(scene.rgb, self.K, scene.instances, im_id=index)
+
+
+class BopScenes(_GTDataset):
+    """Images and GT of a BOP split, GT maps rendered on the fly.
+
+    Instances of objects outside ``models`` are not rendered (their pixels are background unless they occlude,
+    which only ``use_masks_visib`` can tell). Images are resized to ``width`` x ``height`` (same aspect ratio),
+    with K adjusted under the pixel-centre rule.
+    """
+
+    def __init__(self, root: str, models: list[ObjectModel], fragments: list[Fragments], split: str = "test",
+                 width: int = 640, height: int = 480, stride: int = 4, use_masks_visib: bool = False,
+                 max_instances: int = 32, min_visib_fract: float = 0.1, image_keys: list | None = None):
+        super().__init__(models, fragments, width, height, stride, max_instances, min_visib_fract)
+        self.bop = BopDataset(root, split)
+        self.keys = list(image_keys) if image_keys is not None else self.bop.image_keys
+        self.index_of = {m.obj_id: i for i, m in enumerate(models)}
+        self.use_masks_visib = use_masks_visib
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        key = self.keys[index]
+        rgb, K = self.bop.image(key), self.bop.K(key).copy()
+        gts, infos = self.bop.gt(key), self.bop.gt_info(key)
+        masks = self.bop.masks_visib(key) if self.use_masks_visib else None
+        keep = [k for k, g in enumerate(gts) if g["obj_id"] in self.index_of]
+        instances = [Instance(self.index_of[gts[k]["obj_id"]], gts[k]["cam_R_m2c"], gts[k]["cam_t_m2c"])
+                     for k in keep]
+        visib = None if infos is None else [infos[k]["visib_fract"] for k in keep]
+        h0, w0 = rgb.shape[:2]
+        if (w0, h0) != (self.width, self.height):
+            s = self.height / h0
+            if round(w0 * s) != self.width:
+                raise ValueError(f"{self.bop.image_path(key)}: image {w0}x{h0} cannot be resized to "
+                                 f"{self.width}x{self.height} without changing its aspect ratio")
+            img = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float()
+            img = F.interpolate(img, size=(self.height, self.width), mode="bilinear", antialias=True,
+                                align_corners=False)
+            rgb = img[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+            K[:2, :2] *= s
+            K[:2, 2] = (K[:2, 2] + 0.5) * s - 0.5  # pixel centres: u' + 0.5 = s (u + 0.5)
+            if masks is not None:
+                masks = [F.interpolate(torch.from_numpy(m)[None, None].float(), size=(self.height, self.width),
+                                       mode="nearest")[0, 0].bool().numpy() for m in masks]
+        if masks is not None:
+            masks = [masks[k] for k in keep]
+        return self._sample(rgb, K, instances, visib, masks, key.scene_id, key.im_id)

@@ -1,0 +1,131 @@
+"""Datasets and the DataModule: determinism, sample contract, GT round trip from the returned poses, the BOP
+resize rule (stride 4 on the half-size image equals stride 8 on the original), LM-O loading, workers, augmentation."""
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from epos_lightning.data.augment import PhotometricAugmentation
+from epos_lightning.data.datamodule import EposDataModule
+from epos_lightning.data.datasets import BopScenes, SyntheticScenes
+from epos_lightning.objects import furthest_point_fragments
+from epos_lightning.objects.procedural import procedural_objects
+from epos_lightning.render import Instance, render_gt_maps
+
+LMO = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "lmo_dev"
+pytestmark = pytest.mark.render
+
+
+@pytest.fixture(scope="module")
+def objects():
+    models = procedural_objects()
+    return models, [furthest_point_fragments(m.vertices, 16) for m in models]
+
+
+def test_synthetic_is_deterministic_and_follows_the_contract(objects):
+    models, frags = objects
+    a = SyntheticScenes(models, frags, num_samples=4, width=160, height=120, objects_per_image=(3, 4),
+                        distance_mm=(300, 600), seed=1)
+    b = SyntheticScenes(models, frags, num_samples=4, width=160, height=120, objects_per_image=(3, 4),
+                        distance_mm=(300, 600), seed=1)
+    c = SyntheticScenes(models, frags, num_samples=4, width=160, height=120, objects_per_image=(3, 4),
+                        distance_mm=(300, 600), seed=2)
+    s, t, u = a[2], b[2], c[2]
+    for k in s:
+        assert torch.equal(s[k], t[k]), k
+    assert not torch.equal(s["image"], u["image"])
+    assert s["image"].shape == (3, 120, 160) and s["image"].dtype == torch.float32
+    assert 0.0 <= s["image"].min() and s["image"].max() <= 1.0
+    assert s["obj_label"].shape == (30, 40) and s["frag_coords"].shape == (30, 40, 3)
+    assert s["gt_obj"].shape == (16,) and 3 <= s["gt_valid"].sum() <= 4
+    assert set(s["obj_label"].unique().tolist()) <= set(range(len(models) + 1))
+    fg = s["obj_label"] > 0
+    assert fg.any() and (s["frag_label"][fg] < 16).all()
+
+
+def test_labels_round_trip_from_returned_poses(objects):
+    models, frags = objects
+    ds = SyntheticScenes(models, frags, num_samples=3, width=160, height=120, objects_per_image=(4, 5),
+                         distance_mm=(300, 600), seed=3)
+    s = ds[1]
+    n = int(s["gt_valid"].sum())
+    insts = [Instance(int(s["gt_obj"][k]), s["gt_R"][k].double().numpy(), s["gt_t"][k].double().numpy())
+             for k in range(n)]
+    gt = render_gt_maps(ds.renderer, s["K"].double().numpy(), insts, frags, 160, 120, 4,
+                        visib_fract=s["gt_visib"][:n].numpy())
+    assert (gt.obj_label == s["obj_label"]).float().mean() > 0.99  # float32 poses may flip boundary cells
+
+
+def test_bop_resize_rule_on_lmo():
+    from epos_lightning.bop import BopDataset
+
+    bop = BopDataset(LMO, "test")
+    models = bop.load_models()
+    frags = [furthest_point_fragments(m.vertices, 8) for m in models]
+    full = BopScenes(str(LMO), models, frags, width=640, height=480, stride=8)
+    half = BopScenes(str(LMO), models, frags, width=320, height=240, stride=4)
+    a, b = full[3], half[3]
+    assert b["image"].shape == (3, 240, 320)
+    torch.testing.assert_close(b["K"][:2, :2], a["K"][:2, :2] / 2)
+    agree = (a["obj_label"] == b["obj_label"]).float().mean()
+    assert agree > 0.995, f"stride-8 labels of the original and stride-4 labels of the half image agree on {agree}"
+    assert (a["obj_label"] > 0).sum() > 100
+    assert set(a["gt_obj"][a["gt_valid"]].tolist()) <= set(range(8))
+
+
+def test_bop_bad_size_names_the_file(objects):
+    from epos_lightning.bop import BopDataset
+
+    models = BopDataset(LMO, "test").load_models()
+    frags = [furthest_point_fragments(m.vertices, 4) for m in models]
+    ds = BopScenes(str(LMO), models, frags, width=320, height=320, stride=4)
+    with pytest.raises(ValueError, match=r"000002/rgb/\d+\.png: image 640x480 cannot be resized"):
+        ds[0]
+    few = BopScenes(str(LMO), models, frags, width=320, height=240, stride=4, max_instances=2)
+    with pytest.raises(ValueError, match="max_instances"):
+        few[0]
+
+
+def test_augmentation_changes_only_the_image():
+    torch.manual_seed(0)
+    images = torch.rand(4, 3, 32, 48)
+    aug = PhotometricAugmentation()
+    out = aug(images)
+    assert out.shape == images.shape and 0 <= out.min() and out.max() <= 1
+    assert (out - images).abs().mean() > 0.01
+    torch.manual_seed(5)
+    x = aug(images)
+    torch.manual_seed(5)
+    y = aug(images)
+    assert torch.equal(x, y)
+    with pytest.raises(ValueError, match="images"):
+        aug(torch.rand(3, 32, 32))
+
+
+def test_datamodule_links_and_loaders(tmp_path):
+    dm = EposDataModule(image_width=160, image_height=120, num_fragments=8, train_samples=6, val_samples=2,
+                        batch_size=3, num_workers=0, fragment_cache_dir=str(tmp_path))
+    assert dm.num_objects == 7 and dm.num_fragments == 8 and dm.obj_ids == list(range(1, 8))
+    assert dm.fragment_centers.shape == (7, 8, 3) and dm.fragment_sizes.shape == (7, 8)
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["image"].shape == (3, 3, 120, 160) and batch["obj_label"].shape == (3, 30, 40)
+    assert len(dm.val_dataloader()) == 1
+    dm.trainer = SimpleNamespace(training=False)
+    assert torch.equal(dm.on_after_batch_transfer(batch, 0)["image"], batch["image"])
+    dm.trainer = SimpleNamespace(training=True)
+    aug = dm.on_after_batch_transfer(batch, 0)
+    assert not torch.equal(aug["image"], batch["image"]) and torch.equal(aug["obj_label"], batch["obj_label"])
+    with pytest.raises(ValueError, match="object_ids"):
+        EposDataModule(object_ids=[99]).models
+
+
+def test_spawned_workers_after_the_parent_rendered(tmp_path):
+    dm = EposDataModule(image_width=160, image_height=120, num_fragments=8, train_samples=8, batch_size=2,
+                        num_workers=2, fragment_cache_dir=str(tmp_path), val_source=None)
+    dm.setup("fit")
+    dm.train_set[0]  # a GL context now exists in this process
+    batches = list(dm.train_dataloader())
+    assert len(batches) == 4 and all(b["image"].shape == (2, 3, 120, 160) for b in batches)
