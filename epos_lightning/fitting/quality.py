@@ -81,8 +81,8 @@ def pixel_min(values: torch.Tensor, index: torch.Tensor, num_slots: int) -> torc
 
 def soft_support(e2: torch.Tensor, tau_px: float) -> torch.Tensor:
     """Per-correspondence support ``max(0, 1 - e^2/tau^2)`` (0 for non-finite errors)."""
-    s = 1.0 - e2 / (tau_px * tau_px)
-    return torch.where(torch.isfinite(s), s.clamp_min(0), torch.zeros_like(s))
+    # e2 = +inf (behind the camera) gives -inf, clamped to 0; callers never pass NaN.
+    return (1.0 - e2 / (tau_px * tau_px)).clamp_min_(0)
 
 
 def pose_quality(e2: torch.Tensor, pixels: PixelIndex, tau_px: float, valid: torch.Tensor,

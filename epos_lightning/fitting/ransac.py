@@ -92,7 +92,8 @@ def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, 
     du = P[..., 0] / zs - u[..., 0].unsqueeze(1)
     dv = P[..., 1] / zs - u[..., 1].unsqueeze(1)
     e2 = du * du + dv * dv
-    return torch.where(front & torch.isfinite(e2), e2, torch.full_like(e2, float("inf")))
+    # Inputs are sanitised and poses finite, so e2 is finite wherever the point is in front of the camera.
+    return e2.masked_fill_(~front, float("inf"))
 
 
 def _inlier_weights(e2: torch.Tensor, pixels: PixelIndex, valid: torch.Tensor, tau_px: float) -> torch.Tensor:
@@ -477,9 +478,14 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         tri_all = _sample_triplets(p, valid, start, n, max_iterations, sampler, prosac_start_fraction,
                                    prosac_blend_fraction, gen)
         ridx = running.nonzero().squeeze(1)
-        sp = _index_problems(p, ridx)
-        sv = valid[ridx]
-        R, t, ok = _hypotheses(sp, sv, tri_all[ridx], tau_t_px2)
+        everyone = bool(running.all())
+        sp = p if everyone else _index_problems(p, ridx)
+        sv = valid if everyone else valid[ridx]
+        R, t, ok = _hypotheses(sp, sv, tri_all if everyone else tri_all[ridx], tau_t_px2)
+        # Drop the invalid slots (degenerate samples, missing P3P roots) before scoring.
+        nh = max(int(ok.sum(1).max().item()), 1)
+        keep = ok.to(torch.int8).topk(nh, dim=1, sorted=False).indices
+        R, t, ok = _take(R, keep), _take(t, keep), torch.gather(ok, 1, keep)
         # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
         us, Xs = _take(sp.u, sp.subset), _take(sp.X, sp.subset)
         vs = torch.gather(sv, 1, sp.subset)

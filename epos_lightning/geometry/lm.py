@@ -13,7 +13,6 @@ from typing import NamedTuple
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from epos_lightning.geometry.p3p import _cross
 from epos_lightning.utils import check_shape
 
 
@@ -114,17 +113,20 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         w = robust_weights(r)
         x, y = X[..., 0], X[..., 1]
         iz = 1.0 / z
-        # d(u, v)/d(camera point) for the pinhole model.
-        zero = torch.zeros_like(x)
-        du = torch.stack([fx * iz, s * iz, -(fx * x + s * y) * iz * iz], -1)
-        dv = torch.stack([zero, fy * iz, -fy * y * iz * iz], -1)
-        Jp = torch.stack([du, dv], -2)  # (*, N, 2, 3)
-        # Camera point P = R x + t; dP/dw = -[R x]x, dP/dt = I; a row a of d(u,v)/dP gives a^T (-[q]x) = q x a.
-        q = (X - t.unsqueeze(-2)).unsqueeze(-2).expand_as(Jp)
-        J = torch.cat([_cross(q, Jp), Jp], -1)  # (*, N, 2, 6)
-        Jw = J * w[..., None, None]
-        H = torch.einsum("...nki,...nkj->...ij", Jw, J)
-        g = torch.einsum("...nki,...nk->...i", Jw, r)
+        # Rows a (for u) and b (for v) of d(u, v)/dP for the pinhole model, P = R x + t the camera point; with
+        # q = R x, dP/dw = -[q]x, so the rotation part of a row c is q x c, the translation part is c itself.
+        a0, a1, a2 = fx * iz, s * iz, -(fx * x + s * y) * iz * iz
+        b1, b2 = fy * iz, -fy * y * iz * iz
+        q = X - t.unsqueeze(-2)
+        q0, q1, q2 = q.unbind(-1)
+        Ju = torch.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0, a0, a1, a2], -1)
+        Jv = torch.stack([q1 * b2 - q2 * b1, -q0 * b2, q0 * b1, torch.zeros_like(b1), b1, b2], -1)
+        J = torch.cat([Ju, Jv], -2)  # (*, 2N, 6)
+        rr = torch.cat([r[..., 0], r[..., 1]], -1)  # (*, 2N)
+        ww = torch.cat([w, w], -1)
+        Jw = J * ww.unsqueeze(-1)
+        H = Jw.transpose(-1, -2) @ J
+        g = (Jw.transpose(-1, -2) @ rr.unsqueeze(-1)).squeeze(-1)
         diag = torch.diagonal(H, dim1=-2, dim2=-1)
         scale = diag.mean(-1).clamp_min(1e-12)
         Hd = H + (lam * scale)[..., None, None] * eye6 + 1e-12 * eye6

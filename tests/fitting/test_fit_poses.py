@@ -1,0 +1,237 @@
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from epos_lightning.fitting import compact_pixel_ids, fit_poses, pose_quality
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "geometry"))
+from pnp_helpers import K_VGA, project, random_pose  # noqa: E402
+
+
+def _rot_err_deg(Ra, Rb):
+    c = (np.trace(Ra.T @ Rb) - 1) / 2
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def make_problem(rng, n_inst=1, n_pix=300, outlier_frac=0.3, n_alt=2, noise_px=0.5, offset_px=0):
+    """Correspondences of n_inst instances of a 100 mm box-like cloud: every pixel carries n_alt hypotheses, one
+    of them correct (unless the pixel is an outlier). Returns numpy arrays and the GT poses."""
+    uv, xyz, pix, conf, poses = [], [], [], [], []
+    for i in range(n_inst):
+        R, t = random_pose(rng)
+        t[0] = -150 + 300 * i / max(n_inst - 1, 1) if n_inst > 1 else t[0]
+        poses.append((R, t))
+        X = rng.uniform(-50, 50, size=(n_pix, 3))
+        u = project(R, t, X) + rng.normal(size=(n_pix, 2)) * noise_px
+        for j in range(n_pix):
+            pid = offset_px + i * 100000 + j
+            bad = rng.random() < outlier_frac
+            good_slot = -1 if bad else rng.integers(n_alt)
+            for a in range(n_alt):
+                uv.append(u[j])
+                xyz.append(X[j] if a == good_slot else rng.uniform(-50, 50, size=3))
+                pix.append(pid)
+                conf.append(rng.uniform(0.3, 1.0))
+    order = rng.permutation(len(uv))
+    return (np.array(uv)[order], np.array(xyz)[order], np.array(pix)[order], np.array(conf)[order], poses)
+
+
+def _batch(problems, dtype, device, pad_to=None):
+    N = pad_to or max(len(p[0]) for p in problems)
+    B = len(problems)
+    u = torch.zeros(B, N, 2, dtype=dtype)
+    X = torch.zeros(B, N, 3, dtype=dtype)
+    c = torch.zeros(B, N, dtype=dtype)
+    pix = torch.zeros(B, N, dtype=torch.long)
+    v = torch.zeros(B, N, dtype=torch.bool)
+    for i, p in enumerate(problems):
+        n = len(p[0])
+        u[i, :n], X[i, :n] = torch.tensor(p[0]), torch.tensor(p[1])
+        pix[i, :n], c[i, :n], v[i, :n] = torch.tensor(p[2]), torch.tensor(p[3]), True
+    K = torch.tensor(K_VGA, dtype=dtype).expand(B, 3, 3)
+    return [x.to(device) for x in (u, X, c, pix, K)], v.to(device)
+
+
+def test_quality_hand_made_case():
+    # One problem, identity pose at 1 m: pixel 0 has an exact and a 3 px-off alternative (max -> 1.0), pixel 1
+    # a 3 px error (1 - 9/36 = 0.75), pixel 2 only a 7 px error (0), pixel 3 an invalid correspondence.
+    K = torch.tensor(K_VGA).unsqueeze(0)
+    X = torch.zeros(1, 6, 3, dtype=torch.float64)
+    X[0, :, 2] = 0.0
+    u = torch.tensor([[[320.0, 240.0], [323.0, 240.0], [320.0, 243.0], [327.0, 240.0], [320.0, 240.0],
+                       [320.0, 240.0]]], dtype=torch.float64)
+    pix = torch.tensor([[0, 0, 1, 2, 3, 3]])
+    valid = torch.tensor([[True, True, True, True, True, False]])
+    # Pixel 3's valid correspondence (index 4) is exact too.
+    R = torch.eye(3, dtype=torch.float64).view(1, 1, 3, 3)
+    t = torch.tensor([0.0, 0.0, 1000.0], dtype=torch.float64).view(1, 1, 3)
+    Xc = X @ R[0].transpose(-1, -2) + t[0].unsqueeze(-2)
+    proj = Xc[..., :2] / Xc[..., 2:] * torch.tensor([K_VGA[0, 0], K_VGA[1, 1]]) + torch.tensor(K_VGA[:2, 2])
+    e2 = (proj - u).pow(2).sum(-1).unsqueeze(1)
+    pixels = compact_pixel_ids(pix, valid)
+    assert pixels.num_pixels.tolist() == [4]
+    q = pose_quality(e2, pixels, 6.0, valid)
+    assert q.item() == pytest.approx((1.0 + 0.75 + 0.0 + 1.0) / 4)
+
+
+def test_compact_pixel_ids_per_problem():
+    pix = torch.tensor([[70, 5, 70, 9], [3, 3, 3, 1000000]])
+    valid = torch.tensor([[True, True, True, False], [True, True, True, True]])
+    out = compact_pixel_ids(pix, valid)
+    assert out.num_pixels.tolist() == [2, 2]
+    idx = out.index.tolist()
+    assert idx[0][0] == idx[0][2] != idx[0][1] and idx[0][3] == out.num_slots
+    assert idx[1][0] == idx[1][1] == idx[1][2] != idx[1][3]
+
+
+def test_single_instance_recovered(device, dtype):
+    rng = np.random.default_rng(10)
+    probs = [make_problem(rng, outlier_frac=f) for f in (0.1, 0.4, 0.6)]
+    (u, X, c, pix, K), v = _batch(probs, dtype, device)
+    res = fit_poses(u, X, c, pix, K, torch.ones(3, dtype=torch.long), v)
+    assert res.R_m2c.shape == (3, 1, 3, 3) and res.t_m2c.shape == (3, 1, 3) and res.found.shape == (3, 1)
+    assert res.found.all()
+    for i, p in enumerate(probs):
+        R, t = p[4][0]
+        assert _rot_err_deg(res.R_m2c[i, 0].cpu().double().numpy(), R) < 1.0
+        assert np.linalg.norm(res.t_m2c[i, 0].cpu().double().numpy() - t) < 10.0
+        assert 0 < res.score[i, 0] <= 1 and res.num_inliers[i, 0] >= 100
+
+
+@pytest.mark.parametrize("sampler", ["uniform", "prosac"])
+def test_two_instances_and_scores(sampler):
+    rng = np.random.default_rng(11)
+    p = make_problem(rng, n_inst=2, n_pix=250, outlier_frac=0.2)
+    (u, X, c, pix, K), v = _batch([p], torch.float32, "cpu")
+    res = fit_poses(u, X, c, pix, K, torch.tensor([3]), v, sampler=sampler)
+    assert res.found.shape == (1, 3)
+    assert res.found[0, :2].all()
+    est = [(res.R_m2c[0, k].double().numpy(), res.t_m2c[0, k].double().numpy()) for k in range(2)]
+    for R, t in p[4]:
+        d = min(np.linalg.norm(te - t) for _, te in est)
+        assert d < 10.0
+    # A third instance does not exist: if anything is returned for it, it must rank below the real ones.
+    if res.found[0, 2]:
+        assert res.score[0, 2] < res.score[0, :2].min()
+
+
+def test_deterministic_for_seed():
+    rng = np.random.default_rng(12)
+    (u, X, c, pix, K), v = _batch([make_problem(rng, outlier_frac=0.7)], torch.float32, "cpu")
+    a = fit_poses(u, X, c, pix, K, torch.tensor([1]), v, seed=3)
+    b = fit_poses(u, X, c, pix, K, torch.tensor([1]), v, seed=3)
+    assert torch.equal(a.R_m2c, b.R_m2c) and torch.equal(a.t_m2c, b.t_m2c) and torch.equal(a.score, b.score)
+
+
+def _degenerate_batch(rng, dtype):
+    """Problems that must give found=False (and no NaN, no exception)."""
+    probs = []
+    p = make_problem(rng, n_pix=3, outlier_frac=0.0, n_alt=1)  # < 4 correspondences
+    probs.append(p)
+    p = make_problem(rng, n_pix=50, outlier_frac=0.0, n_alt=1)
+    p[1][:] = np.linspace(0, 1, 50)[:, None] * np.array([[10.0, 20.0, 30.0]])  # collinear 3D points
+    probs.append(p)
+    p = make_problem(rng, n_pix=50, outlier_frac=0.0, n_alt=1)
+    p[1][:] = 5.0  # coincident
+    probs.append(p)
+    p = make_problem(rng, n_pix=50, outlier_frac=0.0, n_alt=1)
+    p[0][:, 0] = np.nan  # NaN 2D
+    probs.append(p)
+    p = make_problem(rng, n_pix=50, outlier_frac=0.0, n_alt=1)
+    p[1][::2] = np.inf
+    p[1][1::2, 0] = np.nan  # non-finite 3D everywhere
+    probs.append(p)
+    p = make_problem(rng, n_pix=50, outlier_frac=1.0, n_alt=1)
+    p[0][:] = rng.uniform(0, 640, size=p[0].shape)  # pure noise: no pose explains 6 pixels
+    p[1][:] = rng.uniform(-50, 50, size=p[1].shape)
+    probs.append(p)
+    p = make_problem(rng, n_pix=50, outlier_frac=0.0, n_alt=1)
+    p[2][:] = 7  # all from one pixel: only one pixel can ever be an inlier
+    probs.append(p)
+    return probs
+
+
+def test_degenerate_inputs_give_not_found(device, dtype):
+    rng = np.random.default_rng(13)
+    probs = _degenerate_batch(rng, dtype)
+    (u, X, c, pix, K), v = _batch(probs, dtype, device)
+    res = fit_poses(u, X, c, pix, K, torch.ones(len(probs), dtype=torch.long), v)
+    assert not res.found.any()
+    for x in (res.R_m2c, res.t_m2c, res.score):
+        assert torch.isfinite(x).all()
+
+
+def test_bad_intrinsics_zero_instances_and_empty():
+    rng = np.random.default_rng(14)
+    (u, X, c, pix, K), v = _batch([make_problem(rng), make_problem(rng)], torch.float64, "cpu")
+    K = K.clone()
+    K[0, 0, 0] = float("nan")
+    res = fit_poses(u, X, c, pix, K, torch.tensor([1, 0]), v)
+    assert not res.found.any() and torch.isfinite(res.R_m2c).all()
+    empty = fit_poses(torch.zeros(0, 0, 2), torch.zeros(0, 0, 3), torch.zeros(0, 0), torch.zeros(0, 0, dtype=torch.long),
+                      torch.eye(3).expand(0, 3, 3), torch.zeros(0, dtype=torch.long))
+    assert empty.found.shape == (0, 1)
+
+
+def test_shape_and_argument_errors():
+    u, X, c = torch.zeros(2, 5, 2), torch.zeros(2, 5, 3), torch.zeros(2, 5)
+    pix, K, mi = torch.zeros(2, 5, dtype=torch.long), torch.eye(3).expand(2, 3, 3), torch.ones(2, dtype=torch.long)
+    with pytest.raises(ValueError, match="points_3d"):
+        fit_poses(u, torch.zeros(2, 4, 3), c, pix, K, mi)
+    with pytest.raises(ValueError, match="pixel_ids"):
+        fit_poses(u, X, c, pix.float(), K, mi)
+    with pytest.raises(ValueError, match="max_instances"):
+        fit_poses(u, X, c, pix, K, torch.ones(3, dtype=torch.long))
+    with pytest.raises(ValueError, match="sampler"):
+        fit_poses(u, X, c, pix, K, mi, sampler="lo-ransac")
+
+
+def _random_and_degenerate(n, seed):
+    """A mix of normal, hard and degenerate problems for the robustness runs."""
+    rng = np.random.default_rng(seed)
+    probs = []
+    for i in range(n):
+        kind = i % 4
+        if kind == 3:
+            probs.extend(_degenerate_batch(rng, torch.float32)[rng.integers(7):][:1])
+        else:
+            p = make_problem(rng, n_inst=1 + (kind == 2), n_pix=int(rng.integers(4, 60)),
+                             outlier_frac=float(rng.uniform(0, 0.9)), n_alt=int(rng.integers(1, 3)),
+                             noise_px=float(rng.uniform(0, 3)))
+            if rng.random() < 0.2:
+                p[0][rng.integers(len(p[0]))] = np.nan
+            probs.append(p)
+    return probs
+
+
+def _robustness(n, seed, dtype, chunk=250):
+    probs = _random_and_degenerate(n, seed)
+    n_found = 0
+    for s in range(0, len(probs), chunk):
+        part = probs[s:s + chunk]
+        (u, X, c, pix, K), v = _batch(part, dtype, "cpu")
+        mi = torch.tensor([len(p[4]) for p in part])
+        res = fit_poses(u, X, c, pix, K, mi, v, max_iterations=100, seed=s)
+        for x in (res.R_m2c, res.t_m2c, res.score):
+            assert torch.isfinite(x).all()
+        f = res.found
+        dets = torch.linalg.det(res.R_m2c[f].double())
+        assert torch.allclose(dets, torch.ones_like(dets), atol=1e-3)
+        assert (res.t_m2c[f][:, 2] > 0).all()
+        n_found += int(f.sum())
+    return len(probs), n_found
+
+
+def test_robustness_few_hundred(dtype):
+    n, n_found = _robustness(300, seed=15, dtype=dtype)
+    assert n == 300 and n_found > 100
+
+
+@pytest.mark.slow
+def test_robustness_ten_thousand():
+    n, _ = _robustness(10000, seed=16, dtype=torch.float32)
+    assert n == 10000
