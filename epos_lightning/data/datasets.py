@@ -68,7 +68,7 @@ class _GTDataset(Dataset):
         gt_visib = torch.zeros(I)
         gt_visib[:n] = gt.visib_fract
         return {
-            "image": torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0),
+            "image": torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(2, 0, 1).float().div_(255.0),
             "K": torch.as_tensor(K, dtype=torch.float32),
             "obj_label": gt.obj_label, "frag_label": gt.frag_label, "frag_coords": gt.frag_coords,
             "gt_obj": gt_obj, "gt_R": gt_R, "gt_t": gt_t, "gt_valid": gt_obj >= 0, "gt_visib": gt_visib,

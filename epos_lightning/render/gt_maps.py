@@ -42,16 +42,45 @@ class GTMaps:
     visib_fract: torch.Tensor
 
 
+def _projected_boxes(renderer: Renderer, K: np.ndarray, instances: list[Instance]) -> np.ndarray:
+    """(I, 4) image rectangles [u0, v0, u1, v1] that contain each instance's projection (its 3D box corners)."""
+    boxes = np.zeros((len(instances), 4))
+    for k, inst in enumerate(instances):
+        lo, hi = renderer.meshes[inst.obj_index].bounds
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        cam = corners @ np.asarray(inst.R_m2c).reshape(3, 3).T + np.asarray(inst.t_m2c).reshape(3)
+        if (cam[:, 2] <= 1e-6).any():
+            boxes[k] = (-np.inf, -np.inf, np.inf, np.inf)
+            continue
+        uv = (cam @ K.T)[:, :2] / cam[:, 2:3]
+        boxes[k] = (*uv.min(0), *uv.max(0))
+    return boxes
+
+
 def visibility_fractions(renderer: Renderer, K: np.ndarray, instances: list[Instance], width: int, height: int,
                          instance_map: np.ndarray) -> np.ndarray:
     """BOP-style visibility of each instance: visible pixels in ``instance_map`` (the joint render at this K and
-    size) over its pixels when rendered alone on a 3x larger canvas (so truncated parts count)."""
-    K_big = np.array(K, dtype=np.float64)
+    size) over its pixels when rendered alone on a 3x larger canvas (so truncated parts count).
+
+    An instance whose projected 3D box lies inside the image and overlaps no other instance's box can be neither
+    occluded nor truncated: its fraction is 1 without the extra render.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    boxes = _projected_boxes(renderer, K, instances)
+    K_big = K.copy()
     K_big[0, 2] += width
     K_big[1, 2] += height
     visible = np.bincount(instance_map[instance_map >= 0].ravel(), minlength=len(instances))
     fr = np.zeros(len(instances), dtype=np.float32)
     for k, inst in enumerate(instances):
+        b = boxes[k]
+        others = np.delete(boxes, k, axis=0)
+        overlaps = ((others[:, 0] <= b[2]) & (others[:, 2] >= b[0]) & (others[:, 1] <= b[3])
+                    & (others[:, 3] >= b[1])).any()
+        inside = b[0] >= 0.5 and b[1] >= 0.5 and b[2] <= width - 1.5 and b[3] <= height - 1.5
+        if inside and not overlaps:
+            fr[k] = 1.0 if visible[k] > 0 else 0.0
+            continue
         alone = renderer.render(K_big, [inst], 3 * width, 3 * height).instance
         n_all = int((alone >= 0).sum())
         fr[k] = visible[k] / n_all if n_all > 0 else 0.0

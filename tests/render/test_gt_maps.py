@@ -101,3 +101,21 @@ def test_masks_visib_restrict_labels(scene):
                          visib_fract=np.ones(3))
     cols = torch.nonzero(out.instance == 0)[:, 1]
     assert len(cols) > 0 and (cols * S + 1.5 < W // 2).all()
+
+
+def test_visibility_shortcut_equals_rendering():
+    models = procedural_objects(["box", "bowl"])
+    renderer = Renderer([m.mesh for m in models])
+    frags = [furthest_point_fragments(m.vertices, 8) for m in models]
+    # Far apart and inside the image: the shortcut applies and must agree with the explicit alone-render.
+    insts = [Instance(0, np.eye(3), np.array([-150.0, 0.0, 800.0])), Instance(1, np.eye(3), np.array([150.0, 0, 800]))]
+    gt = render_gt_maps(renderer, K, insts, frags, W, H, stride=S)
+    assert gt.visib_fract.tolist() == [1.0, 1.0]
+    from epos_lightning.geometry.camera import scale_intrinsics_to_stride
+
+    Ks = scale_intrinsics_to_stride(torch.tensor(K), S).numpy()
+    Kb = Ks.copy()
+    Kb[:2, 2] += [W // S, H // S]
+    for k, inst in enumerate(insts):
+        alone = (renderer.render(Kb, [inst], 3 * W // S, 3 * H // S).instance >= 0).sum()
+        assert (gt.instance == k).sum() == alone
