@@ -53,7 +53,8 @@ def run_single(args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    net = EposNet(args.m, args.fragments, backbone=args.backbone).to(device).train()
+    # frozen batch-norm statistics, as in the paper (and needed for a batch of 1)
+    net = EposNet(args.m, args.fragments, backbone=args.backbone, freeze_bn=True).to(device).train()
     opt = torch.optim.SGD(net.parameters(), lr=1e-4, momentum=0.9)
     batch = _batch(args.batch, args.height, args.width, args.m, args.fragments, args.fg_fraction, device)
 

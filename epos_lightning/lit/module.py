@@ -48,7 +48,7 @@ class EposModule(LightningModule):
         num_fragments: n per object (linked from the DataModule).
         backbone: ``"resnet50"``, ``"resnet101"`` or ``"mobilenet_v3_large"``.
         backbone_weights: optional local file with backbone weights; nothing is downloaded.
-        freeze_bn: batch-norm statistics frozen, affine trainable (the paper's setting).
+        freeze_bn: batch-norm statistics frozen, affine trainable (the paper's setting; see ``EposNet``).
         frozen_stages: backbone stages (0..5) without gradient.
         fragment_sizes: optional (m, n) fragment sizes h in mm (a nested list or a tensor), for the coordinate
             error in mm; stored as the buffer ``fragment_sizes_mm`` (NaN when unknown), not as a hyper-parameter.

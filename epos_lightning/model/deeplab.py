@@ -216,7 +216,10 @@ class EposNet(nn.Module):
             DeepLabv3 state dict (backbone and ASPP are loaded); see :func:`_load_backbone_weights`. Never
             downloaded; the heads and the decoder always start fresh.
         freeze_bn: keep every batch-norm layer in eval mode (running statistics frozen) while its affine
-            parameters stay trainable, as in the paper's training.
+            parameters stay trainable, as in the paper's training. Training and evaluation then compute the same
+            function, and a batch of 1 works. It also trains from random initialisation (a toy overfit with Adam
+            reached the same loss either way), whereas trained statistics lag behind the weights in short runs
+            (MobileNetV3's batch-norm momentum is 0.01), so evaluation after a few hundred steps can be far off.
         frozen_stages: number of backbone stages (0..5) whose parameters get no gradient; stage 0 is the stem,
             stage 1 ends at stride 4. Their batch norms are frozen too.
         aspp_dropout: dropout after the ASPP projection (the original: keep_prob 0.9).
@@ -247,7 +250,8 @@ class EposNet(nn.Module):
         if not 0 <= frozen_stages <= 5:
             raise ValueError(f"frozen_stages: expected 0..5, got {frozen_stages!r}")
         self.num_objects, self.num_fragments = num_objects, num_fragments
-        self.freeze_bn, self.frozen_stages = freeze_bn, frozen_stages
+        self.freeze_bn = bool(freeze_bn)
+        self.frozen_stages = frozen_stages
 
         self.register_buffer("pixel_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -304,6 +308,10 @@ class EposNet(nn.Module):
         sizes = check_shape(image, "image", "B 3 H W")
         if sizes["H"] % 4 or sizes["W"] % 4:
             raise ValueError(f"image: height and width must be divisible by 4, got {tuple(image.shape)}")
+        pool_bn = self.aspp.convs[-1][2]
+        if sizes["B"] == 1 and pool_bn.training:
+            raise ValueError("image: a batch of 1 cannot train batch-norm statistics (the ASPP image-pooling branch "
+                             "sees one value per channel); use freeze_bn=True or a batch of at least 2")
         x = (image - self.pixel_mean) / self.pixel_std
         low, high = self.backbone(x)
         high = self.aspp(high)

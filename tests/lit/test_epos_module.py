@@ -51,7 +51,7 @@ def test_fit_writes_tensorboard_scalars_and_images(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     torch.manual_seed(0)
-    model = _module(optimizer="adamw", lr=1e-3, log_images_every_n_steps=2,
+    model = _module(optimizer="adamw", lr=1e-3, log_images_every_n_steps=2, freeze_bn=True,
                     fragment_sizes=torch.full((M, N), 12.0))
     logger = TensorBoardLogger(tmp_path, name="epos", default_hp_metric=False)
     trainer = Trainer(max_steps=3, accelerator="cpu", logger=logger, log_every_n_steps=1, limit_val_batches=1,

@@ -94,6 +94,12 @@ def test_frozen_batch_norm_keeps_statistics_and_trains_affine():
     assert not torch.equal(mean, bn2.running_mean)
 
 
+def test_trainable_statistics_refuse_a_batch_of_one():
+    assert EposNet(2, 4, backbone=MOBILE).freeze_bn  # the paper's setting is the default
+    with pytest.raises(ValueError, match="batch of 1"):
+        EposNet(2, 4, backbone=MOBILE, freeze_bn=False).train()(torch.rand(1, 3, 32, 32))
+
+
 def test_frozen_stages():
     net = EposNet(2, 4, backbone=MOBILE, freeze_bn=False, frozen_stages=2).train()
     stages = net.backbone.stages
@@ -164,7 +170,7 @@ def test_foreground_index_and_empty_sparse_heads():
     label = torch.tensor([[[0, 1, 255], [2, 0, 3]]])
     idx = foreground_index(label, num_objects=2)  # 3 > m counts as not foreground
     assert idx.tolist() == [[0, 0, 0, 1], [0, 1, 1, 0]]
-    net = EposNet(2, 4, backbone=MOBILE)
+    net = EposNet(2, 4, backbone=MOBILE, freeze_bn=True)
     out = net.forward_train(torch.rand(1, 3, 32, 32), torch.zeros(1, 8, 8, dtype=torch.long))
     assert out.frag_logits.shape == (0, 4) and out.frag_coords.shape == (0, 4, 3)
     assert out.frag_logits.requires_grad
