@@ -7,6 +7,7 @@ import glob
 
 import pytest
 import torch
+from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader, Dataset
 
 from epos_lightning.lit import EposModule
@@ -154,3 +155,43 @@ def test_checkpoint_of_other_object_set_is_refused():
     with pytest.raises(ValueError, match="num_objects"):
         model.on_load_checkpoint(ckpt)
     model.on_load_checkpoint({"hyper_parameters": dict(model.hparams)})
+
+
+class LinkedData(LightningDataModule):
+    """Stand-in for EposDataModule's linked properties (tensors, as it exposes them)."""
+
+    def __init__(self, m: int = 3, n: int = 5):
+        super().__init__()
+        self.m, self.n = m, n
+
+    @property
+    def num_objects(self) -> int:
+        return self.m
+
+    @property
+    def num_fragments(self) -> int:
+        return self.n
+
+    @property
+    def fragment_sizes(self) -> torch.Tensor:
+        return torch.full((self.m, self.n), 7.0)
+
+    @property
+    def fragment_centers(self) -> torch.Tensor:
+        return torch.ones(self.m, self.n, 3)
+
+
+def test_lightning_cli_links_counts_and_fragment_tensors(monkeypatch):
+    from lightning.pytorch.cli import LightningCLI
+
+    class CLI(LightningCLI):
+        def add_arguments_to_parser(self, parser):
+            for name in ("num_objects", "num_fragments", "fragment_sizes", "fragment_centers"):
+                parser.link_arguments(f"data.{name}", f"model.{name}", apply_on="instantiate")
+
+    monkeypatch.setattr("sys.argv", ["epos"])
+    cli = CLI(EposModule, LinkedData, run=False, save_config_callback=None,
+              args=["--model.backbone=mobilenet_v3_large", "--trainer.accelerator=cpu", "--data.m=3"])
+    assert cli.model.hparams.num_objects == 3 and cli.model.hparams.num_fragments == 5
+    assert cli.model.fragment_sizes_mm.shape == (3, 5) and float(cli.model.fragment_sizes_mm[0, 0]) == 7.0
+    assert cli.model.fragment_centers_mm.shape == (3, 5, 3)
