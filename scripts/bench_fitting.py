@@ -253,11 +253,12 @@ def run_opencv(ps, usac: bool, tau=4.0, iters=400):
 
 def _run_peer(ps, fit_one):
     ests, times = [], []
+    c0 = time.process_time()
     for p, c in enumerate(ps.corr):
         t0 = time.perf_counter()
         ests.append(_sequential(fit_one, c, len(ps.gt[p][0])))
         times.append(time.perf_counter() - t0)
-    return ests, np.array(times)
+    return ests, np.array(times), time.process_time() - c0
 
 
 def run_ours(ps, device="cpu", dtype=torch.float32, bucket_budget=60000, **params):
@@ -293,18 +294,20 @@ def run_ours(ps, device="cpu", dtype=torch.float32, bucket_budget=60000, **param
     if device != "cpu":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     results = []
     for b, u, X, cf, pix, K, mi, v in batches:
         results.append((b, fit_poses(u, X, cf, pix, K, mi, v, **params)))
     if device != "cpu":
         torch.cuda.synchronize()
     total = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     for b, r in results:
         R, t, s, f = (x.cpu().double().numpy() if x.is_floating_point() else x.cpu().numpy()
                       for x in (r.R_m2c, r.t_m2c, r.score, r.found))
         for i, p in enumerate(b):
             ests[p] = [(R[i, k], t[i, k], s[i, k]) for k in range(R.shape[1]) if f[i, k]]
-    return ests, total
+    return ests, total, cpu
 
 
 def main():
@@ -323,34 +326,35 @@ def main():
         sets.append(generate_problems(sets[0], args.fresh, args.fresh_seed))
     methods = args.methods.split(",")
     for ps in sets:
-        rows = []
-        ref_total = None
+        rows = []  # name, metrics, median wall s (nan: batched), total wall s, total CPU s
         if "poselib" in methods:
-            ests, times = run_poselib(ps)
-            ref_total = times.sum()
-            rows.append(("poselib_400", evaluate(ps, ests), np.median(times), times.sum()))
+            ests, times, cpu = run_poselib(ps)
+            rows.append(("poselib_400", evaluate(ps, ests), np.median(times), times.sum(), cpu))
         if "cv_p3p" in methods:
-            ests, times = run_opencv(ps, usac=False)
-            rows.append(("cv_p3p_lm", evaluate(ps, ests), np.median(times), times.sum()))
+            ests, times, cpu = run_opencv(ps, usac=False)
+            rows.append(("cv_p3p_lm", evaluate(ps, ests), np.median(times), times.sum(), cpu))
         if "cv_usac" in methods:
-            ests, times = run_opencv(ps, usac=True)
-            rows.append(("cv_usac_msac_lo", evaluate(ps, ests), np.median(times), times.sum()))
+            ests, times, cpu = run_opencv(ps, usac=True)
+            rows.append(("cv_usac_msac_lo", evaluate(ps, ests), np.median(times), times.sum(), cpu))
         if "ours" in methods:
             devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
             for dev in devices:
                 for lo in args.ours_variants.split(","):
                     run_ours(ps, device=dev, local_optimization=lo)  # warm-up (allocator, kernels)
-                    ests, total = run_ours(ps, device=dev, local_optimization=lo)
-                    rows.append((f"ours_{lo}_{dev}", evaluate(ps, ests), float("nan"), total))
+                    ests, total, cpu = run_ours(ps, device=dev, local_optimization=lo)
+                    rows.append((f"ours_{lo}_{dev}", evaluate(ps, ests), float("nan"), total, cpu))
+        ref = next((r for r in rows if r[0] == "poselib_400"), None)
         print(f"\n## {ps.name}: {len(ps.corr)} problems, {sum(len(g[0]) for g in ps.gt)} GT instances, "
               f"torch threads {torch.get_num_threads()}")
-        print("| method | MSPD<10px | MSSD<0.1d | AR_MSPD | AR_MSSD | time med ms | time total s | time / PoseLib |")
-        print("|---|---|---|---|---|---|---|---|")
-        for name, m, med, tot in rows:
-            ratio = f"{tot / ref_total:.2f}" if ref_total else "-"
-            med_s = "batched" if np.isnan(med) else f"{1e3 * med:.2f}"
+        print("| method | MSPD<10px | MSSD<0.1d | AR_MSPD | AR_MSSD | time med ms | wall total s | CPU total s | "
+              "wall / PoseLib | CPU / PoseLib |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for name, m, med, tot, cpu in rows:
+            rw = f"{tot / ref[3]:.2f}" if ref else "-"
+            rc = f"{cpu / ref[4]:.2f}" if ref else "-"
+            med_s = f"batched ({1e3 * tot / len(ps.corr):.2f}/problem)" if np.isnan(med) else f"{1e3 * med:.2f}"
             print(f"| {name} | {m['mspd10']:.3f} | {m['mssd01']:.3f} | {m['ar_mspd']:.3f} | {m['ar_mssd']:.3f} | "
-                  f"{med_s} | {tot:.2f} | {ratio} |")
+                  f"{med_s} | {tot:.2f} | {cpu:.2f} | {rw} | {rc} |")
 
 
 if __name__ == "__main__":

@@ -83,9 +83,13 @@ def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, 
 
     Shape: R (B, H, 3, 3), t (B, H, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3) -> (B, H, N)
     """
-    KR = K.unsqueeze(1) @ R
-    Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).squeeze(-1)
-    P = X.unsqueeze(1) @ KR.transpose(-1, -2) + Kt.unsqueeze(-2)  # (B, H, N, 3)
+    B, H = R.shape[:2]
+    N = X.shape[1]
+    KR = K.unsqueeze(1) @ R  # (B, H, 3, 3)
+    Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).squeeze(-1)  # (B, H, 3)
+    # One (N, 3) x (3, 3H) product per problem instead of B*H tiny ones.
+    P = (X @ KR.permute(0, 3, 1, 2).reshape(B, 3, H * 3)).view(B, N, H, 3) + Kt.unsqueeze(1)
+    P = P.permute(0, 2, 1, 3)  # (B, H, N, 3) view
     z = P[..., 2]
     front = z > 1e-6
     zs = torch.where(front, z, torch.ones_like(z))
@@ -155,7 +159,7 @@ def fit_poses(
     sampler: Literal["prosac", "uniform"] = "uniform",
     prosac_start_fraction: float = 0.1,
     prosac_blend_fraction: float = 0.5,
-    chunk_iterations: int = 100,
+    chunk_iterations: int = 64,
     presample_size: int = 128,
     candidates_per_chunk: int = 8,
     local_optimization: Literal["none", "lsq", "graph"] = "lsq",
@@ -188,7 +192,8 @@ def fit_poses(
         sampler: ``"prosac"`` (confidence order blending to uniform) or ``"uniform"``.
         prosac_start_fraction: PROSAC draws first from this top fraction of the correspondences ...
         prosac_blend_fraction: ... growing linearly to all of them after this fraction of the iterations.
-        chunk_iterations: iterations per batched step (early stop and LO are checked between chunks).
+        chunk_iterations: iterations of the first batched step; each next step doubles (early stop and LO are
+            checked between steps).
         presample_size: correspondences of the pre-scoring subset.
         candidates_per_chunk: hypotheses per problem and chunk that get the full quality.
         local_optimization: ``"none"``, ``"lsq"`` (LM on the inliers) or ``"graph"`` (LM on spatially coherent
@@ -471,8 +476,11 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
     running = torch.ones(B, dtype=torch.bool, device=device)
     graph_w = spatial_coherence_weight if local_optimization == "graph" else None
     start = 0
+    chunk = chunk_iterations
     while start < max_iterations and running.any():
-        n = min(chunk_iterations, max_iterations - start)
+        # Chunks double in size: easy problems stop after the first, hard ones pay few batched steps.
+        n = min(chunk, max_iterations - start)
+        chunk *= 2
         # Random numbers are drawn for every problem, running or not, so a problem's samples do not depend on
         # which other problems stopped early.
         tri_all = _sample_triplets(p, valid, start, n, max_iterations, sampler, prosac_start_fraction,

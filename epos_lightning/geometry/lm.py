@@ -1,6 +1,8 @@
 """Batched Levenberg-Marquardt refinement of the reprojection error over SO(3) x R^3, on torch tensors.
 
-Written by hand; kornia supplies the Rodrigues map (``axis_angle_to_rotation_matrix``). Each pose of a batch is
+Written by hand (kornia has no PnP refinement; its ``axis_angle_to_rotation_matrix`` is the reference the tests
+hold our small Rodrigues map to, which is written out here because it runs once per LM iteration and the
+dispatch cost of its many small ops dominated on CPU). Each pose of a batch is
 refined on its own weighted correspondences (weight 0 masks a correspondence out), with a left-multiplied
 rotation increment ``R <- exp([w]x) R``, ``t <- t + dt``, the damping adapted per pose (a step is kept only when it
 lowers that pose's cost), optionally with Huber weights re-computed at every iteration (IRLS).
@@ -11,8 +13,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix
-
 from epos_lightning.utils import check_shape
 
 
@@ -28,6 +28,25 @@ class RefinedPose(NamedTuple):
     R_m2c: torch.Tensor
     t_m2c: torch.Tensor
     cost: torch.Tensor
+
+
+def rodrigues(w: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``exp([w]x)`` of axis-angle vectors (radians).
+
+    Shape:
+        - w: (*, 3) -> (*, 3, 3)
+    """
+    th2 = (w * w).sum(-1, keepdim=True)
+    th = th2.sqrt()
+    small = th2 < 1e-12
+    # Taylor expansions near zero keep the coefficients finite.
+    a = torch.where(small, 1 - th2 / 6, torch.sin(th) / torch.where(small, torch.ones_like(th), th))
+    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / torch.where(small, torch.ones_like(th2), th2))
+    x, y, z = w.unbind(-1)
+    zero = torch.zeros_like(x)
+    W = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(*w.shape[:-1], 3, 3)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return eye + a.unsqueeze(-1) * W + b.unsqueeze(-1) * (W @ W)
 
 
 def _residuals(R, t, points_2d, points_3d, K):
@@ -132,7 +151,7 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         Hd = H + (lam * scale)[..., None, None] * eye6 + 1e-12 * eye6
         delta = -torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1)
         delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
-        Rn = axis_angle_to_rotation_matrix(delta[..., :3].reshape(-1, 3)).reshape(R.shape).to(dtype) @ R
+        Rn = rodrigues(delta[..., :3]) @ R
         tn = t + delta[..., 3:]
         rn, Xn, zn = _residuals(Rn, tn, p2, p3, K)
         cn = cost_of(rn, w0)

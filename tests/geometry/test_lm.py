@@ -67,3 +67,13 @@ def test_reprojection_errors_hand_case():
     assert e2[0] == pytest.approx(0.0, abs=1e-9)
     assert e2[1] == pytest.approx(9.0, abs=1e-6)
     assert e2[2] == float("inf")  # behind the camera
+
+
+def test_rodrigues_matches_kornia(dtype):
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    from epos_lightning.geometry.lm import rodrigues
+
+    w = torch.randn(50, 3, dtype=dtype, generator=torch.Generator().manual_seed(0))
+    w[:5] *= 1e-8  # near zero
+    torch.testing.assert_close(rodrigues(w), axis_angle_to_rotation_matrix(w), atol=1e-5, rtol=1e-5)
