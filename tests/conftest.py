@@ -36,3 +36,14 @@ def device(request) -> torch.device:
 @pytest.fixture(params=[torch.float32, torch.float64], ids=["float32", "float64"])
 def dtype(request) -> torch.dtype:
     return request.param
+
+
+@pytest.fixture(scope="session")
+def lmo_dev():
+    """The LM-O development subset (``../shared/datasets/lmo_dev`` beside the checkout, or ``$EPOS_LMO_DEV``)."""
+    from pathlib import Path
+
+    path = Path(os.environ.get("EPOS_LMO_DEV", Path(__file__).resolve().parents[2] / "shared/datasets/lmo_dev"))
+    if not (path / "models").is_dir():
+        pytest.skip(f"LM-O development subset not found at {path}")
+    return path

@@ -16,7 +16,6 @@ from epos_lightning.objects import furthest_point_fragments
 from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.render import Instance, Renderer, render_gt_maps
 
-LMO = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "lmo_dev"
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +86,8 @@ def test_gt_maps_consistent_with_scene_gt(written):
     assert n > 50
 
 
-def test_reads_lmo_dev_as_it_is():
-    ds = BopDataset(LMO, "test")
+def test_reads_lmo_dev_as_it_is(lmo_dev):
+    ds = BopDataset(lmo_dev, "test")
     assert ds.obj_ids == [1, 5, 6, 8, 9, 10, 11, 12]
     assert len(ds.image_keys) == 20 and not ds.has_depth()
     key = ds.image_keys[0]

@@ -1,7 +1,6 @@
 """Datasets and the DataModule: determinism, sample contract, GT round trip from the returned poses, the BOP
 resize rule (stride 4 on the half-size image equals stride 8 on the original), LM-O loading, workers, augmentation."""
 
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,7 +14,6 @@ from epos_lightning.objects import furthest_point_fragments
 from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.render import Instance, render_gt_maps
 
-LMO = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "lmo_dev"
 pytestmark = pytest.mark.render
 
 
@@ -59,14 +57,14 @@ def test_labels_round_trip_from_returned_poses(objects):
     assert (gt.obj_label == s["obj_label"]).float().mean() > 0.99  # float32 poses may flip boundary cells
 
 
-def test_bop_resize_rule_on_lmo():
+def test_bop_resize_rule_on_lmo(lmo_dev):
     from epos_lightning.bop import BopDataset
 
-    bop = BopDataset(LMO, "test")
+    bop = BopDataset(lmo_dev, "test")
     models = bop.load_models()
     frags = [furthest_point_fragments(m.vertices, 8) for m in models]
-    full = BopScenes(str(LMO), models, frags, width=640, height=480, stride=8)
-    half = BopScenes(str(LMO), models, frags, width=320, height=240, stride=4)
+    full = BopScenes(str(lmo_dev), models, frags, width=640, height=480, stride=8)
+    half = BopScenes(str(lmo_dev), models, frags, width=320, height=240, stride=4)
     a, b = full[3], half[3]
     assert b["image"].shape == (3, 240, 320)
     torch.testing.assert_close(b["K"][:2, :2], a["K"][:2, :2] / 2)
@@ -76,15 +74,15 @@ def test_bop_resize_rule_on_lmo():
     assert set(a["gt_obj"][a["gt_valid"]].tolist()) <= set(range(8))
 
 
-def test_bop_bad_size_names_the_file(objects):
+def test_bop_bad_size_names_the_file(lmo_dev):
     from epos_lightning.bop import BopDataset
 
-    models = BopDataset(LMO, "test").load_models()
+    models = BopDataset(lmo_dev, "test").load_models()
     frags = [furthest_point_fragments(m.vertices, 4) for m in models]
-    ds = BopScenes(str(LMO), models, frags, width=320, height=320, stride=4)
+    ds = BopScenes(str(lmo_dev), models, frags, width=320, height=320, stride=4)
     with pytest.raises(ValueError, match=r"000002/rgb/\d+\.png: image 640x480 cannot be resized"):
         ds[0]
-    few = BopScenes(str(LMO), models, frags, width=320, height=240, stride=4, max_instances=2)
+    few = BopScenes(str(lmo_dev), models, frags, width=320, height=240, stride=4, max_instances=2)
     with pytest.raises(ValueError, match="max_instances"):
         few[0]
 
