@@ -117,6 +117,7 @@ class EposModule(LightningModule):
             if not bool(torch.isfinite(centers).all()):
                 raise ValueError("fragment_centers: expected finite coordinates in mm")
         self.register_buffer("fragment_centers_mm", centers)
+        self._val_stats: torch.Tensor | None = None
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint trained for another object set, fragment count or backbone, naming the setting."""
@@ -158,15 +159,33 @@ class EposModule(LightningModule):
         metrics = pixel_metrics(out, obj_label, batch["frag_label"], batch["frag_coords"],
                                 fragment_sizes_mm=sizes if known else None)
 
-        values = {"loss": terms.total, "loss_obj": terms.obj, "loss_frag": terms.frag, "loss_coord": terms.coord,
-                  "obj_iou": metrics.obj_iou, "frag_acc": metrics.frag_acc,
-                  ("coord_err_mm" if metrics.coord_err_mm else "coord_err_norm"): metrics.coord_err}
         train = stage == "train"
-        for name, value in values.items():
-            if value is not None:
-                self.log(f"{stage}/{name}", value.detach(), on_step=train, on_epoch=not train,
-                         prog_bar=name == "loss", sync_dist=not train, batch_size=image.shape[0])
+        losses = {"loss": terms.total, "loss_obj": terms.obj, "loss_frag": terms.frag, "loss_coord": terms.coord}
+        for name, value in losses.items():
+            self.log(f"{stage}/{name}", value.detach(), on_step=train, on_epoch=not train,
+                     prog_bar=name == "loss", sync_dist=not train, batch_size=image.shape[0])
+        if train:
+            # Per-step metrics of this batch; undefined ones (no object, no foreground) are skipped.
+            for name, value in self._metric_values(metrics).items():
+                if value is not None:
+                    self.log(f"train/{name}", value, on_step=True, on_epoch=False, batch_size=image.shape[0])
+        else:
+            # Validation accumulates counts and reduces them once per epoch (see on_validation_epoch_end): a
+            # dataset-level IoU, and every rank takes part in the same collectives even when its batches lack
+            # foreground.
+            stats = torch.cat([metrics.obj_inter, metrics.obj_union, torch.stack([
+                (metrics.pred_frag == batch["frag_label"][out.index[:, 0], out.index[:, 2], out.index[:, 3]]).sum(),
+                torch.tensor(out.index.shape[0], device=image.device),
+                metrics.pixel_coord_err.sum()]).double()])
+            self._val_stats = stats if self._val_stats is None else self._val_stats + stats
         return terms, out, metrics
+
+    def _metric_values(self, metrics: PixelMetrics) -> dict[str, torch.Tensor | None]:
+        unit = "coord_err_mm" if metrics.coord_err_mm else "coord_err_norm"
+        return {"obj_iou": metrics.obj_iou, "frag_acc": metrics.frag_acc, unit: metrics.coord_err}
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_stats = None
 
     # -- steps -----------------------------------------------------------------------------------------------
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
@@ -195,6 +214,24 @@ class EposModule(LightningModule):
         """
 
     def on_validation_epoch_end(self) -> None:
+        """Log the epoch's pixel metrics from counts summed over batches and ranks, then the pose-level ones."""
+        m = self.hparams.num_objects
+        stats = self._val_stats
+        if stats is None:
+            stats = torch.zeros(2 * m + 3, dtype=torch.float64, device=self.device)
+        stats = self.trainer.strategy.reduce(stats, reduce_op="sum")
+        inter, union, (correct, fg, err_sum) = stats[:m], stats[m:2 * m], stats[2 * m:]
+        present = union > 0
+        if bool(present.any()):
+            self.log("val/obj_iou", (inter[present] / union[present]).mean().float())
+        if fg > 0:
+            unit = "coord_err_norm" if bool(torch.isnan(self.fragment_sizes_mm).any()) else "coord_err_mm"
+            self.log("val/frag_acc", (correct / fg).float())
+            self.log(f"val/{unit}", (err_sum / fg).float())
+        self._val_stats = None
+        self.pose_validation_epoch_end()
+
+    def pose_validation_epoch_end(self) -> None:
         """Reduce what :meth:`pose_validation_step` accumulated (e.g. log ``val/ar``); a no-op for now."""
 
     # =========================================================================================================

@@ -29,6 +29,8 @@ class PixelMetrics:
         pred_obj_label: (B, h, w) argmax object label (0 background).
         pixel_coord_err: (P,) per-foreground-pixel coordinate error, same unit as ``coord_err``.
         pred_frag: (P,) argmax fragment of the GT object at each foreground pixel.
+        obj_inter, obj_union: (m,) float64 per-object intersection and union pixel counts, for accumulating a
+            dataset-level IoU over batches.
     """
 
     obj_iou: torch.Tensor | None
@@ -38,6 +40,8 @@ class PixelMetrics:
     pred_obj_label: torch.Tensor
     pixel_coord_err: torch.Tensor
     pred_frag: torch.Tensor
+    obj_inter: torch.Tensor
+    obj_union: torch.Tensor
 
 
 @torch.no_grad()
@@ -78,4 +82,5 @@ def pixel_metrics(
     frag_acc = (pred_frag == gt_frag).float().mean() if P else None
     coord_err = err.mean() if P else None
     return PixelMetrics(obj_iou=obj_iou, frag_acc=frag_acc, coord_err=coord_err, coord_err_mm=coord_err_mm,
-                        pred_obj_label=pred, pixel_coord_err=err, pred_frag=pred_frag)
+                        pred_obj_label=pred, pixel_coord_err=err, pred_frag=pred_frag,
+                        obj_inter=inter, obj_union=union)
