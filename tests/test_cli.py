@@ -1,0 +1,72 @@
+"""The ``epos`` LightningCLI on tiny settings: fit writes TensorBoard scalars and images and checkpoints, resumes
+from its checkpoint, links object/fragment counts from the data, rejects bad settings; 2-process DDP on CPU."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from epos_lightning.cli import run_cli
+
+pytestmark = pytest.mark.render
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = str(ROOT / "configs" / "demo.yaml")
+
+
+def tiny(tmp_path, *extra):
+    return ["-c", DEMO, "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
+            "--data.batch_size", "2", "--data.num_workers", "0", "--data.val_samples", "2",
+            "--data.fragment_cache_dir", str(tmp_path / "cache"), "--trainer.limit_val_batches", "1",
+            "--trainer.val_check_interval", "2", "--trainer.log_every_n_steps", "1",
+            "--model.log_images_every_n_steps", "1",
+            "--trainer.logger.init_args.save_dir", str(tmp_path / "logs"), *extra]
+
+
+@pytest.fixture(autouse=True)
+def _no_pytest_argv(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["epos"])
+
+
+def test_fit_logs_checkpoints_and_resumes(tmp_path):
+    cli = run_cli(["fit", *tiny(tmp_path, "--trainer.max_steps", "2")])
+    assert cli.model.hparams.num_objects == 7 and cli.model.hparams.num_fragments == 4
+    assert torch.equal(cli.model.fragment_sizes_mm, cli.datamodule.fragment_sizes)
+    log_dir = Path(cli.trainer.log_dir)
+    events = EventAccumulator(str(log_dir), size_guidance={"images": 0}).Reload()
+    scalars = set(events.Tags()["scalars"])
+    for tag in ("train/loss", "train/loss_obj", "train/loss_frag", "train/loss_coord", "train/obj_iou",
+                "train/frag_acc", "train/lr", "val/loss"):
+        assert tag in scalars, (tag, scalars)
+    assert any(t.startswith("train/") for t in events.Tags()["images"])
+    last = log_dir / "checkpoints" / "last.ckpt"
+    assert last.is_file() and (log_dir / "config.yaml").is_file()
+    resumed = run_cli(["fit", *tiny(tmp_path, "--trainer.max_steps", "3"), "--ckpt_path", str(last)])
+    assert resumed.trainer.global_step == 3
+
+
+def test_bad_settings_name_the_setting(tmp_path):
+    with pytest.raises(SystemExit):
+        run_cli(["fit", *tiny(tmp_path), "--model.backbone", "resnet7"], run=False)
+    with pytest.raises(SystemExit):
+        run_cli(["fit", *tiny(tmp_path), "--model.num_objects", "3"], run=False)  # linked: set through data
+
+
+@pytest.mark.ddp
+def test_ddp_two_processes_on_cpu(tmp_path):
+    rec = tmp_path / "rec"
+    cmd = [sys.executable, "-m", "epos_lightning.cli", "fit",
+           *tiny(tmp_path, "--trainer.max_steps", "3", "--trainer.strategy", "ddp", "--trainer.devices", "2",
+                 "--data.val_source", "null", "--data.train_samples", "12", "--trainer.limit_val_batches", "0",
+                 "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
+                 f"--trainer.callbacks.out_dir={rec}")]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ranks = [json.loads((rec / f"samples_rank{r}.json").read_text()) for r in (0, 1)]
+    assert all(r["world_size"] == 2 and r["global_step"] == 3 for r in ranks)
+    seen = [{tuple(s) for s in r["samples"]} for r in ranks]
+    assert seen[0] and seen[1] and not (seen[0] & seen[1]), seen  # each rank its own shard
+    assert ranks[0]["weights_checksum"] == pytest.approx(ranks[1]["weights_checksum"], rel=1e-9)
