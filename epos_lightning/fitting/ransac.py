@@ -153,6 +153,7 @@ def fit_poses(
     truncation: float = 1.5,
     max_iterations: int = 400,
     tau_q: float = 0.5,
+    min_iterations: int = 0,
     tau_t_px2: float = 100.0,
     tau_d: float = 20.0,
     min_inliers: int = 6,
@@ -166,8 +167,9 @@ def fit_poses(
     lo_iterations: int = 3,
     lo_max_points: int = 256,
     spatial_coherence_weight: float = 0.1,
-    refine_rounds: int = 3,
-    refine_iterations: int = 6,
+    refine_rounds: int = 6,
+    refine_iterations: int = 8,
+    refine_tau_px: float | None = None,
     reassign: bool = True,
     seed: int = 0,
 ) -> PoseFitResult:
@@ -186,6 +188,7 @@ def fit_poses(
             truncated threshold in the authors' code); it is the tau of the quality q and the inlier test.
         max_iterations: tau_i, sampled triplets per instance (degenerate samples count).
         tau_q: early stop once the best hypothesis has q >= tau_q (q over the still unexplained pixels).
+        min_iterations: the early stop is not tested before this many iterations.
         tau_t_px2: minimum 2D triangle area of a sample (px^2).
         tau_d: radius of the 5D neighbourhood graph ([u, v] px and 0.1 * xyz mm) of the spatial-coherence LO.
         min_inliers: minimum inlier pixels of an accepted instance.
@@ -203,6 +206,7 @@ def fit_poses(
         spatial_coherence_weight: weight of the neighbourhood term of the ``"graph"`` inlier selection.
         refine_rounds: EPnP + LM inlier re-selection rounds of the final refinement.
         refine_iterations: LM iterations per round.
+        refine_tau_px: inlier threshold of the final refinement (default: the effective threshold).
         reassign: PEARL-like re-assignment of pixels to instances and refit when several were found.
         seed: seed of the sampler; results are deterministic for a seed.
 
@@ -285,7 +289,8 @@ def fit_poses(
             break
         idx = todo.nonzero().squeeze(1)
         sub = _subset_problems(probs, idx, conf, active_valid)
-        state, extra = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q, tau_t_px2=tau_t_px2,
+        state, extra = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q,
+                                        min_iterations=min_iterations, tau_t_px2=tau_t_px2,
                                         tau_d=tau_d, max_iterations=max_iterations, sampler=sampler,
                                         prosac_start_fraction=prosac_start_fraction,
                                         prosac_blend_fraction=prosac_blend_fraction,
@@ -294,7 +299,7 @@ def fit_poses(
                                         local_optimization=local_optimization, lo_iterations=lo_iterations,
                                         spatial_coherence_weight=spatial_coherence_weight,
                                         refine_rounds=refine_rounds, refine_iterations=refine_iterations,
-                                        lo_max_points=lo_max_points, gen=gen)
+                                        lo_max_points=lo_max_points, refine_tau_px=refine_tau_px, gen=gen)
         e2 = _errors(state.R.unsqueeze(1), state.t.unsqueeze(1), sub.u, sub.X, sub.K)
         w = _inlier_weights(e2, sub.pixels, active_valid[idx], tau)[:, 0]
         npx = _count_inlier_pixels(w.unsqueeze(1), sub.pixels)[:, 0]
@@ -311,7 +316,8 @@ def fit_poses(
         active_valid[idx] = active_valid[idx] & ~explained
 
     if reassign and I > 1:
-        _reassign_and_refit(probs, ok, R_out, t_out, found, tau=tau, rounds=refine_rounds,
+        _reassign_and_refit(probs, ok, R_out, t_out, found, tau=tau if refine_tau_px is None else refine_tau_px,
+                            rounds=refine_rounds,
                             iterations=refine_iterations)
 
     # Final scores and inlier counts over all pixels of the problem.
@@ -402,13 +408,13 @@ def _lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.T
 
 def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, tau: float,
             rounds: int, iterations: int, use_epnp: bool, graph_weight: float | None, tau_d: float,
-            accept_ratio: float, max_points: int | None = None):
+            accept_ratio: float, max_points: int | None = None, tau_select: float | None = None):
     """Iterated inlier selection + LM from (R, t) (B poses); keeps a result only if q >= accept_ratio * q."""
     Rb, tb, qb = R, t, q
     Rc, tc = R, t
     for r in range(rounds):
         e2 = _errors(Rc.unsqueeze(1), tc.unsqueeze(1), p.u, p.X, p.K)
-        w = _inlier_weights(e2, p.pixels, valid, tau)[:, 0]
+        w = _inlier_weights(e2, p.pixels, valid, tau if tau_select is None else tau_select)[:, 0]
         if graph_weight is not None:
             w = _coherent_inliers(p, valid, e2[:, 0], w, tau, tau_d, graph_weight)
         enough = w.sum(1) >= 6
@@ -462,11 +468,13 @@ def _coherent_inliers(p: _Problems, valid: torch.Tensor, e2: torch.Tensor, w: to
     return ((out > 0) & (e2m <= torch.gather(best, 1, p.pixels.index))).to(e2.dtype)
 
 
-def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: float, tau_t_px2: float,
+def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: float, min_iterations: int,
+                     tau_t_px2: float,
                      tau_d: float, max_iterations: int, sampler: str, prosac_start_fraction: float,
                      prosac_blend_fraction: float, chunk_iterations: int, candidates_per_chunk: int,
                      local_optimization: str, lo_iterations: int, spatial_coherence_weight: float,
-                     refine_rounds: int, refine_iterations: int, lo_max_points: int, gen: torch.Generator):
+                     refine_rounds: int, refine_iterations: int, lo_max_points: int,
+                     refine_tau_px: float | None, gen: torch.Generator):
     B = valid.shape[0]
     device, dtype = p.u.device, p.u.dtype
     R_best = torch.eye(3, dtype=dtype, device=device).repeat(B, 1, 1)
@@ -524,7 +532,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         R_best[ridx], t_best[ridx], q_best[ridx] = Rr, tr, qr
         iters[ridx] += n
         start += n
-        running = running & (q_best < tau_q)
+        running = running & ((q_best < tau_q) | (start < min_iterations))
 
     # Final EPnP + LM refinement of the best hypothesis on its inliers.
     has = q_best > 0
@@ -532,7 +540,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         hi = has.nonzero().squeeze(1)
         hp = _index_problems(p, hi)
         Rf, tf, qf = _refine(hp, valid[hi], R_best[hi], t_best[hi], q_best[hi], tau, refine_rounds,
-                             refine_iterations, True, graph_w, tau_d, 0.9)
+                             refine_iterations, True, graph_w, tau_d, 0.9, tau_select=refine_tau_px)
         R_best[hi], t_best[hi], q_best[hi] = Rf, tf, qf
     return _SearchState(R_best, t_best, q_best, iters), None
 

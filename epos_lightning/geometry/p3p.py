@@ -35,7 +35,8 @@ class P3PSolutions(NamedTuple):
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(-1)
+    # Explicit sums: reductions over a trailing size-3 dimension are slow on CPU.
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -58,8 +59,16 @@ def _adj3(M: torch.Tensor) -> torch.Tensor:
     return torch.stack([_cross(r1, r2), _cross(r2, r0), _cross(r0, r1)], dim=-1)
 
 
+def _norm(a: torch.Tensor) -> torch.Tensor:
+    return _dot(a, a).sqrt()
+
+
+def _matvec(M: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return M[..., :, 0] * w[..., 0:1] + M[..., :, 1] * w[..., 1:2] + M[..., :, 2] * w[..., 2:3]
+
+
 def _quad_form(v: torch.Tensor, M: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    return ((M * w.unsqueeze(-2)).sum(-1) * v).sum(-1)
+    return _dot(v, _matvec(M, w))
 
 
 def _homogeneous_quadratic(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
@@ -118,26 +127,26 @@ def _null_vector(D: torch.Tensor) -> torch.Tensor:
     """Unit null vector of (nearly) rank-2 symmetric (*, 3, 3) matrices: the largest cross product of two rows."""
     r0, r1, r2 = D[..., 0, :], D[..., 1, :], D[..., 2, :]
     cands = torch.stack([_cross(r0, r1), _cross(r0, r2), _cross(r1, r2)], -2)
-    n = cands.norm(dim=-1)
+    n = _norm(cands)
     idx = n.argmax(-1, keepdim=True)
     z = torch.gather(cands, -2, idx.unsqueeze(-1).expand(*idx.shape, 3)).squeeze(-2)
-    return z / z.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(D.dtype).tiny)
+    return z / _norm(z).unsqueeze(-1).clamp_min(torch.finfo(D.dtype).tiny)
 
 
 def _orthonormal_complement(z: torch.Tensor):
     eye = torch.eye(3, dtype=z.dtype, device=z.device)
     e = eye[z.abs().argmin(-1)]
     p = _cross(z, e)
-    p = p / p.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(z.dtype).tiny)
+    p = p / _norm(p).unsqueeze(-1).clamp_min(torch.finfo(z.dtype).tiny)
     return p, _cross(z, p)
 
 
 def _frame(d1: torch.Tensor, d2: torch.Tensor) -> torch.Tensor:
     """Right-handed orthonormal frame (columns) from two non-parallel vectors."""
     tiny = torch.finfo(d1.dtype).tiny
-    e1 = d1 / d1.norm(dim=-1, keepdim=True).clamp_min(tiny)
+    e1 = d1 / _norm(d1).unsqueeze(-1).clamp_min(tiny)
     e3 = _cross(d1, d2)
-    e3 = e3 / e3.norm(dim=-1, keepdim=True).clamp_min(tiny)
+    e3 = e3 / _norm(e3).unsqueeze(-1).clamp_min(tiny)
     return torch.stack([e1, _cross(e3, e1), e3], dim=-1)
 
 
@@ -175,13 +184,13 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     finite = torch.isfinite(bearings).all(-1).all(-1) & torch.isfinite(points_3d).all(-1).all(-1)
     y = torch.where(finite[..., None, None], bearings, torch.eye(3, dtype=dtype, device=device))
     x = torch.where(finite[..., None, None], points_3d, torch.eye(3, dtype=dtype, device=device))
-    y = y / y.norm(dim=-1, keepdim=True).clamp_min(tiny)
+    y = y / _norm(y).unsqueeze(-1).clamp_min(tiny)
     y1, y2, y3 = y[..., 0, :], y[..., 1, :], y[..., 2, :]
     x1, x2, x3 = x[..., 0, :], x[..., 1, :], x[..., 2, :]
 
-    a12 = (x1 - x2).pow(2).sum(-1)
-    a13 = (x1 - x3).pow(2).sum(-1)
-    a23 = (x2 - x3).pow(2).sum(-1)
+    a12 = _dot(x1 - x2, x1 - x2)
+    a13 = _dot(x1 - x3, x1 - x3)
+    a23 = _dot(x2 - x3, x2 - x3)
     scale = ((a12 + a13 + a23) / 3).clamp_min(tiny)
     area = _cross(x2 - x1, x3 - x1).norm(dim=-1)
     nondegenerate = finite & (area > 1e3 * eps * scale)
@@ -207,8 +216,8 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     B = torch.where(swap[..., None, None], D1, D2)
     p3 = torch.where(swap, det1, det2)
     p0 = torch.where(swap, det2, det1)
-    p2 = (_adj3(B) * A.transpose(-1, -2)).sum((-1, -2))
-    p1 = (_adj3(A) * B.transpose(-1, -2)).sum((-1, -2))
+    p2 = (_adj3(B) * A.transpose(-1, -2)).flatten(-2).sum(-1)
+    p1 = (_adj3(A) * B.transpose(-1, -2)).flatten(-2).sum(-1)
     roots, real = _cubic_real_roots(p3, p2, p1, p0)
     # Both conics singular: A itself is a degenerate member.
     both_singular = p3.abs() <= 1e-12 * (p2.abs() + p1.abs() + tiny)
@@ -235,14 +244,14 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     lams, oks = [], []
     for la, lb in ((l1a, l1b), (l2a, l2b)):
         u = la.unsqueeze(-1) * p + lb.unsqueeze(-1) * q
-        u = u / u.norm(dim=-1, keepdim=True).clamp_min(tiny)
+        u = u / _norm(u).unsqueeze(-1).clamp_min(tiny)
         qa, qb, qc = _quad_form(u, B, u), _quad_form(u, B, z), _quad_form(z, B, z)
         (r1a, r1b), (r2a, r2b), real2 = _homogeneous_quadratic(qa, qb, qc)
         for ra, rb in ((r1a, r1b), (r2a, r2b)):
             v = ra.unsqueeze(-1) * u + rb.unsqueeze(-1) * z
             form = _quad_form(v, M12, v) + _quad_form(v, M13, v) + _quad_form(v, M23, v)
             k = torch.sqrt(((a12 + a13 + a23) / form.clamp_min(tiny)).clamp_min(0))
-            lam = v * (k * torch.sign(v.sum(-1))).unsqueeze(-1)
+            lam = v * (k * torch.sign(v[..., 0] + v[..., 1] + v[..., 2])).unsqueeze(-1)
             lams.append(lam)
             oks.append(real2 & plane_ok & (form > tiny))
     lam = torch.stack(lams, -2)  # (*, 4, 3)
@@ -263,7 +272,7 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
             torch.stack([z0, 2 * (l2 + bb[..., 2] * l3), 2 * (l3 + bb[..., 2] * l2)], -1)], -2)
         det = _det3(J)
         good = det.abs() > 1e-10 * (J.abs().amax((-1, -2)) ** 3 + tiny)
-        step = (_adj3(J) * F.unsqueeze(-2)).sum(-1) / torch.where(good, det, torch.ones_like(det)).unsqueeze(-1)
+        step = _matvec(_adj3(J), F) / torch.where(good, det, torch.ones_like(det)).unsqueeze(-1)
         lam = torch.where(good.unsqueeze(-1) & torch.isfinite(step).all(-1, keepdim=True), lam - step, lam)
 
     lam = lam * torch.sqrt(scale)[..., None, None]
@@ -273,8 +282,9 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     Pc = lam.unsqueeze(-1) * y.unsqueeze(-3)  # (*, 4, 3 points, 3)
     Fw = _frame(x2 - x1, x3 - x1).unsqueeze(-3)
     Fc = _frame(Pc[..., 1, :] - Pc[..., 0, :], Pc[..., 2, :] - Pc[..., 0, :])
-    R = (Fc.unsqueeze(-2) * Fw.unsqueeze(-3)).sum(-1)  # Fc @ Fw^T
-    t = Pc.mean(-2) - (R * x.mean(-2)[..., None, None, :]).sum(-1)
+    R = (Fc[..., :, 0:1] * Fw[..., :, 0].unsqueeze(-2) + Fc[..., :, 1:2] * Fw[..., :, 1].unsqueeze(-2)
+         + Fc[..., :, 2:3] * Fw[..., :, 2].unsqueeze(-2))  # Fc @ Fw^T
+    t = (Pc[..., 0, :] + Pc[..., 1, :] + Pc[..., 2, :]) / 3 - _matvec(R, ((x1 + x2 + x3) / 3).unsqueeze(-2))
     ok = ok & torch.isfinite(R).all(-1).all(-1) & torch.isfinite(t).all(-1)
     eye = torch.eye(3, dtype=dtype, device=device).expand(*batch, 4, 3, 3)
     R = torch.where(ok[..., None, None], R, eye)
