@@ -222,12 +222,13 @@ class EposModule(LightningModule):
         stats = self.trainer.strategy.reduce(stats, reduce_op="sum")
         inter, union, (correct, fg, err_sum) = stats[:m], stats[m:2 * m], stats[2 * m:]
         present = union > 0
+        # The values are equal on every rank already; sync_dist only keeps Lightning from warning about them.
         if bool(present.any()):
-            self.log("val/obj_iou", (inter[present] / union[present]).mean().float())
+            self.log("val/obj_iou", (inter[present] / union[present]).mean().float(), sync_dist=True)
         if fg > 0:
             unit = "coord_err_norm" if bool(torch.isnan(self.fragment_sizes_mm).any()) else "coord_err_mm"
-            self.log("val/frag_acc", (correct / fg).float())
-            self.log(f"val/{unit}", (err_sum / fg).float())
+            self.log("val/frag_acc", (correct / fg).float(), sync_dist=True)
+            self.log(f"val/{unit}", (err_sum / fg).float(), sync_dist=True)
         self._val_stats = None
         self.pose_validation_epoch_end()
 
