@@ -48,11 +48,16 @@ def test_fit_logs_checkpoints_and_resumes(tmp_path):
     assert resumed.trainer.global_step == 3
 
 
-def test_bad_settings_name_the_setting(tmp_path):
+def test_bad_settings_name_the_setting(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        run_cli(["fit", *tiny(tmp_path), "--model.backbone", "resnet7"], run=False)
+        run_cli([*tiny(tmp_path), "--model.backbone", "resnet7"], run=False)
+    err = capsys.readouterr().err
+    assert "backbone" in err and "resnet7" in err
     with pytest.raises(SystemExit):
-        run_cli(["fit", *tiny(tmp_path), "--model.num_objects", "3"], run=False)  # linked: set through data
+        run_cli([*tiny(tmp_path), "--model.num_objects", "3"], run=False)  # linked: set through data
+    assert "num_objects" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="object_ids"):
+        run_cli([*tiny(tmp_path), "--data.object_ids", "[42]"], run=False)
 
 
 @pytest.mark.ddp
@@ -70,3 +75,14 @@ def test_ddp_two_processes_on_cpu(tmp_path):
     seen = [{tuple(s) for s in r["samples"]} for r in ranks]
     assert seen[0] and seen[1] and not (seen[0] & seen[1]), seen  # each rank its own shard
     assert ranks[0]["weights_checksum"] == pytest.approx(ranks[1]["weights_checksum"], rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["lmo", "tless", "ycbv"])
+def test_paper_configs_build(tmp_path, lmo_dev, name):
+    cli = run_cli(["-c", str(ROOT / "configs" / f"{name}.yaml"), "--data.objects", str(lmo_dev / "models"),
+                   "--data.fragment_cache_dir", str(tmp_path), "--data.object_ids", "[1, 5, 8]",
+                   "--trainer.logger.init_args.save_dir", str(tmp_path / "logs")], run=False)
+    hp = cli.model.hparams
+    assert hp.backbone == "resnet101" and hp.num_fragments == 64 and hp.num_objects == 3
+    assert hp.optimizer == "sgd" and hp.lr == 1e-4 and hp.freeze_bn
+    assert cli.datamodule.image_width == 640 and cli.model.hparams.max_steps == 200000

@@ -27,7 +27,8 @@ class EposDataModule(L.LightningDataModule):
     """Data for EPOS training and validation.
 
     Args:
-        objects: ``"procedural"`` or a BOP models folder (``obj_XXXXXX.ply`` + ``models_info.json``).
+        objects: ``"procedural"``, a BOP models folder (``obj_XXXXXX.ply`` + ``models_info.json``), or None for
+            the ``models`` folder of ``train_source`` when that is a BOP dataset.
         object_ids: BOP obj_ids to use (default: all in the folder).
         num_fragments: fragments per object (the paper: 64).
         image_width, image_height: input size in px (BOP images are resized to it); stride: output stride.
@@ -40,7 +41,7 @@ class EposDataModule(L.LightningDataModule):
         fragment_cache_dir: where fragments are cached (default ``~/.cache/epos_lightning/fragments``).
     """
 
-    def __init__(self, objects: str = "procedural", object_ids: list[int] | None = None, num_fragments: int = 64,
+    def __init__(self, objects: str | None = "procedural", object_ids: list[int] | None = None, num_fragments: int = 64,
                  image_width: int = 640, image_height: int = 480, stride: int = 4,
                  train_source: str = "synthetic", train_split: str = "train_pbr",
                  val_source: str | None = "synthetic", val_split: str = "test",
@@ -77,6 +78,11 @@ class EposDataModule(L.LightningDataModule):
     # ----- objects and fragments (available before setup, for argument linking) -----
     @cached_property
     def models(self) -> list[ObjectModel]:
+        if self.objects is None:
+            if self.train_source == "synthetic":
+                raise ValueError("data.objects: give 'procedural' or a BOP models folder (objects default to "
+                                 "the models of train_source only when that is a BOP dataset)")
+            return load_models(f"{self.train_source}/models", self.object_ids)
         if self.objects == "procedural":
             models = procedural_objects()
             if self.object_ids is not None:
