@@ -7,7 +7,8 @@ either densely for all objects ("full", 4mn+m+1 channels at every pixel) or only
 pixels ("gathered"). Part 2 reports images/s of the gathered training step for MobileNetV3 at the demo size.
 Every configuration runs in its own subprocess so that its peak memory is its own: on CUDA
 ``torch.cuda.max_memory_allocated``, on CPU the process's peak resident set size (``resource.getrusage``), reported
-as the increase over the state just before the first step. Batches are random tensors in the data contract
+as the increase over the state just before the first step (coarse on CPU: the allocator reuses freed blocks), next
+to the exact size of the head outputs of one forward. Batches are random tensors in the data contract
 (``--fg-fraction`` of the pixels foreground, spread over the objects); data loading is not included.
 
 Usage::
@@ -88,8 +89,16 @@ def run_single(args) -> dict:
         times.append(time.perf_counter() - t0)
     peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else _rss_mb()
     t = sorted(times)[len(times) // 2]
+    # Exact size of the head outputs (float32) of one forward: what the two modes differ in.
+    pixels = args.batch * (args.height // 4) * (args.width // 4)
+    channels = 4 * args.m * args.fragments + args.m + 1
+    if args.mode == "full":
+        head_mb = channels * pixels * 4 / 2**20
+    else:
+        fg = int(foreground_index(batch["obj_label"], args.m).shape[0])
+        head_mb = ((args.m + 1) * pixels + 4 * args.fragments * fg) * 4 / 2**20
     return {"m": args.m, "mode": args.mode, "step_s": t, "img_per_s": args.batch / t, "peak_mb": peak,
-            "step_mb": peak - base, "channels": 4 * args.m * args.fragments + args.m + 1}
+            "step_mb": peak - base, "channels": channels, "head_mb": head_mb}
 
 
 def _child(args, **over) -> dict:
@@ -137,15 +146,16 @@ def main(argv: list[str] | None = None) -> None:
     mem = "peak CUDA memory allocated" if args.device.startswith("cuda") else "peak RSS"
     print(f"# bench_train: {args.backbone}, n={args.fragments}, {args.height}x{args.width}, batch {args.batch}, "
           f"{device_name}, fg fraction {args.fg_fraction}, median of {args.steps} steps")
-    print(f"| m | channels | heads | step time (s) | {mem} (MiB) | step increase (MiB) |")
-    print("|---:|---:|---|---:|---:|---:|")
+    print(f"| m | channels | heads | step time (s) | {mem} (MiB) | step increase (MiB) | head outputs (MiB) |")
+    print("|---:|---:|---|---:|---:|---:|---:|")
     for m in args.objects:
         for mode in ("full", "gathered"):
             r = _child(args, m=m, mode=mode)
             if "error" in r:
-                print(f"| {m} | {4 * m * args.fragments + m + 1} | {mode} | failed: {r['error']} | | |")
+                print(f"| {m} | {4 * m * args.fragments + m + 1} | {mode} | failed: {r['error']} | | | |")
             else:
-                print(f"| {m} | {r['channels']} | {mode} | {r['step_s']:.3f} | {r['peak_mb']:.0f} | {r['step_mb']:.0f} |")
+                print(f"| {m} | {r['channels']} | {mode} | {r['step_s']:.3f} | {r['peak_mb']:.0f} | {r['step_mb']:.0f} "
+                      f"| {r['head_mb']:.1f} |")
             sys.stdout.flush()
     if not args.skip_demo:
         r = _child(args, m=args.demo_objects, mode="gathered", backbone="mobilenet_v3_large",
