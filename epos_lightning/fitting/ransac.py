@@ -168,8 +168,9 @@ def fit_poses(
     lo_max_points: int = 256,
     spatial_coherence_weight: float = 0.1,
     refine_rounds: int = 6,
-    refine_iterations: int = 8,
+    refine_iterations: int = 4,
     refine_tau_px: float | None = None,
+    refine_max_points: int | None = None,
     reassign: bool = True,
     seed: int = 0,
 ) -> PoseFitResult:
@@ -207,6 +208,7 @@ def fit_poses(
         refine_rounds: EPnP + LM inlier re-selection rounds of the final refinement.
         refine_iterations: LM iterations per round.
         refine_tau_px: inlier threshold of the final refinement (default: the effective threshold).
+        refine_max_points: at most this many inliers (fixed random choice) per LM of the final refinement.
         reassign: PEARL-like re-assignment of pixels to instances and refit when several were found.
         seed: seed of the sampler; results are deterministic for a seed.
 
@@ -299,7 +301,8 @@ def fit_poses(
                                         local_optimization=local_optimization, lo_iterations=lo_iterations,
                                         spatial_coherence_weight=spatial_coherence_weight,
                                         refine_rounds=refine_rounds, refine_iterations=refine_iterations,
-                                        lo_max_points=lo_max_points, refine_tau_px=refine_tau_px, gen=gen)
+                                        lo_max_points=lo_max_points, refine_tau_px=refine_tau_px,
+                                        refine_max_points=refine_max_points, gen=gen)
         e2 = _errors(state.R.unsqueeze(1), state.t.unsqueeze(1), sub.u, sub.X, sub.K)
         w = _inlier_weights(e2, sub.pixels, active_valid[idx], tau)[:, 0]
         npx = _count_inlier_pixels(w.unsqueeze(1), sub.pixels)[:, 0]
@@ -412,9 +415,13 @@ def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
     """Iterated inlier selection + LM from (R, t) (B poses); keeps a result only if q >= accept_ratio * q."""
     Rb, tb, qb = R, t, q
     Rc, tc = R, t
+    w_prev = None
     for r in range(rounds):
         e2 = _errors(Rc.unsqueeze(1), tc.unsqueeze(1), p.u, p.X, p.K)
         w = _inlier_weights(e2, p.pixels, valid, tau if tau_select is None else tau_select)[:, 0]
+        if w_prev is not None and torch.equal(w, w_prev):
+            break  # the inlier sets are stable: LM would return the same poses
+        w_prev = w
         if graph_weight is not None:
             w = _coherent_inliers(p, valid, e2[:, 0], w, tau, tau_d, graph_weight)
         enough = w.sum(1) >= 6
@@ -474,7 +481,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
                      prosac_blend_fraction: float, chunk_iterations: int, candidates_per_chunk: int,
                      local_optimization: str, lo_iterations: int, spatial_coherence_weight: float,
                      refine_rounds: int, refine_iterations: int, lo_max_points: int,
-                     refine_tau_px: float | None, gen: torch.Generator):
+                     refine_tau_px: float | None, refine_max_points: int | None, gen: torch.Generator):
     B = valid.shape[0]
     device, dtype = p.u.device, p.u.dtype
     R_best = torch.eye(3, dtype=dtype, device=device).repeat(B, 1, 1)
@@ -526,7 +533,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         if local_optimization != "none" and improved.any():
             li = improved.nonzero().squeeze(1)
             lp = _index_problems(sp, li)
-            Rl, tl, ql = _refine(lp, sv[li], Rr[li], tr[li], qr[li], tau, lo_iterations, 4, False, graph_w,
+            Rl, tl, ql = _refine(lp, sv[li], Rr[li], tr[li], qr[li], tau, lo_iterations, 3, False, graph_w,
                                  tau_d, 1.0 + 1e-9, max_points=lo_max_points)
             Rr[li], tr[li], qr[li] = Rl, tl, ql
         R_best[ridx], t_best[ridx], q_best[ridx] = Rr, tr, qr
@@ -540,7 +547,8 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         hi = has.nonzero().squeeze(1)
         hp = _index_problems(p, hi)
         Rf, tf, qf = _refine(hp, valid[hi], R_best[hi], t_best[hi], q_best[hi], tau, refine_rounds,
-                             refine_iterations, True, graph_w, tau_d, 0.9, tau_select=refine_tau_px)
+                             refine_iterations, True, graph_w, tau_d, 0.9, max_points=refine_max_points,
+                             tau_select=refine_tau_px)
         R_best[hi], t_best[hi], q_best[hi] = Rf, tf, qf
     return _SearchState(R_best, t_best, q_best, iters), None
 

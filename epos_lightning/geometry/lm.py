@@ -83,9 +83,10 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         points_2d: pixels (OpenCV centres); points_3d: model points (mm).
         K: intrinsics per pose.
         weights: non-negative weights per correspondence; 0 excludes it. Default all ones.
-        iterations: LM iterations (each one linear solve per pose).
+        iterations: at most this many LM iterations (each one linear solve per pose); stops early once no pose
+            improves by more than a relative 1e-9.
         huber_px: if given, Huber loss with this scale (IRLS); otherwise plain least squares.
-        damping: initial LM damping, relative to the mean diagonal of the normal equations.
+        damping: initial LM damping, relative to each diagonal entry of the normal equations.
 
     Shape:
         - R_m2c: (*, 3, 3), t_m2c: (*, 3), points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3),
@@ -108,7 +109,6 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
     w0 = torch.where(torch.isfinite(weights), weights, torch.zeros_like(weights)).clamp_min(0)
     p2 = torch.nan_to_num(points_2d)
     p3 = torch.nan_to_num(points_3d)
-    eye6 = torch.eye(6, dtype=dtype, device=R.device)
 
     def robust_weights(r):
         if huber_px is None:
@@ -147,8 +147,9 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         H = Jw.transpose(-1, -2) @ J
         g = (Jw.transpose(-1, -2) @ rr.unsqueeze(-1)).squeeze(-1)
         diag = torch.diagonal(H, dim1=-2, dim2=-1)
-        scale = diag.mean(-1).clamp_min(1e-12)
-        Hd = H + (lam * scale)[..., None, None] * eye6 + 1e-12 * eye6
+        # Marquardt's scaling (damping proportional to each diagonal entry): rotation and translation entries of
+        # H differ by orders of magnitude, so an isotropic damping would stall the translation.
+        Hd = H + torch.diag_embed(lam.unsqueeze(-1) * diag + 1e-9 * diag.amax(-1, keepdim=True) + 1e-12)
         delta = -torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1)
         delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
         Rn = rodrigues(delta[..., :3]) @ R
@@ -156,6 +157,13 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         rn, Xn, zn = _residuals(Rn, tn, p2, p3, K)
         cn = cost_of(rn, w0)
         better = (cn < cost) & torch.isfinite(cn)
+        # Converged everywhere (no pose gains more than a relative 1e-9): further iterations change nothing.
+        if not bool((better & (cost - cn > 1e-9 * cost)).any()):
+            lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e9)
+            R = torch.where(better[..., None, None], Rn, R)
+            t = torch.where(better[..., None], tn, t)
+            cost = torch.where(better, cn, cost)
+            break
         R = torch.where(better[..., None, None], Rn, R)
         t = torch.where(better[..., None], tn, t)
         r = torch.where(better[..., None, None], rn, r)
