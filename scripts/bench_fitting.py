@@ -226,15 +226,9 @@ def run_opencv(ps, usac: bool, tau=4.0, iters=400):
         if len(uv) < 4:
             return None
         if usac:
-            params = cv2.UsacParams()
-            params.threshold = tau
-            params.maxIterations = iters
-            params.confidence = 0.99
-            params.sampler = cv2.SAMPLING_UNIFORM
-            params.score = cv2.SCORE_METHOD_MSAC
-            params.loMethod = cv2.LOCAL_OPTIM_INNER_LO
-            params.final_polisher = cv2.LSQ_POLISHER
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, uv, K, None, params=params)
+            # OpenCV 5 routes solvePnPRansac with a USAC flag to USAC (default: MSAC-style score, LO, LSQ polish).
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, uv, K, None, iterationsCount=iters, reprojectionError=tau,
+                                                     confidence=0.99, flags=cv2.USAC_DEFAULT)
         else:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, uv, K, None, iterationsCount=iters, reprojectionError=tau,
                                                      confidence=0.99, flags=cv2.SOLVEPNP_P3P)
@@ -316,7 +310,8 @@ def main():
     ap.add_argument("--fresh", type=int, default=100, help="number of freshly generated problems (0: none)")
     ap.add_argument("--fresh-seed", type=int, default=123)
     ap.add_argument("--methods", default="ours,poselib,cv_p3p,cv_usac")
-    ap.add_argument("--ours-variants", default="lsq", help="comma list of local_optimization values for ours")
+    ap.add_argument("--ours-variants", default="lsq",
+                    help="comma list of LO[/SAMPLER] for ours, e.g. lsq,none,graph,lsq/prosac")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = ap.parse_args()
     if args.threads:
@@ -335,14 +330,16 @@ def main():
             rows.append(("cv_p3p_lm", evaluate(ps, ests), np.median(times), times.sum(), cpu))
         if "cv_usac" in methods:
             ests, times, cpu = run_opencv(ps, usac=True)
-            rows.append(("cv_usac_msac_lo", evaluate(ps, ests), np.median(times), times.sum(), cpu))
+            rows.append(("cv_usac_default", evaluate(ps, ests), np.median(times), times.sum(), cpu))
         if "ours" in methods:
             devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
             for dev in devices:
-                for lo in args.ours_variants.split(","):
-                    run_ours(ps, device=dev, local_optimization=lo)  # warm-up (allocator, kernels)
-                    ests, total, cpu = run_ours(ps, device=dev, local_optimization=lo)
-                    rows.append((f"ours_{lo}_{dev}", evaluate(ps, ests), float("nan"), total, cpu))
+                for variant in args.ours_variants.split(","):
+                    lo, _, sampler = variant.partition("/")
+                    kw = dict(local_optimization=lo, sampler=sampler or "uniform")
+                    run_ours(ps, device=dev, **kw)  # warm-up (allocator, kernels)
+                    ests, total, cpu = run_ours(ps, device=dev, **kw)
+                    rows.append((f"ours_{lo}_{kw['sampler']}_{dev}", evaluate(ps, ests), float("nan"), total, cpu))
         ref = next((r for r in rows if r[0] == "poselib_400"), None)
         print(f"\n## {ps.name}: {len(ps.corr)} problems, {sum(len(g[0]) for g in ps.gt)} GT instances, "
               f"torch threads {torch.get_num_threads()}")

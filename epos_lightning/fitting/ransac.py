@@ -285,8 +285,9 @@ def fit_poses(
     probs = _Problems(u, X, bearings, Ks, torch.empty(0), pixels, subset, torch.empty(0), X5, subset_keys % 1.0)
 
     active_valid = ok.clone()
+    stopped = torch.zeros(B, dtype=torch.bool, device=device)  # no acceptable instance left to find
     for k in range(I):
-        todo = (max_inst > k) & ((active_valid.sum(1) >= 4))
+        todo = (max_inst > k) & (active_valid.sum(1) >= 4) & ~stopped
         if not todo.any():
             break
         idx = todo.nonzero().squeeze(1)
@@ -311,6 +312,7 @@ def fit_poses(
         R_out[idx, k] = torch.where(acc[:, None, None], state.R, R_out[idx, k])
         t_out[idx, k] = torch.where(acc[:, None], state.t, t_out[idx, k])
         found[idx, k] = acc
+        stopped[idx] = ~acc
         iters[idx, k] = state.iterations
         # Remove the whole pixels this instance explains (also its symmetric alternatives there).
         px_expl = torch.zeros(len(idx), pixels.num_slots + 1, dtype=torch.bool, device=device)

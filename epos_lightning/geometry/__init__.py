@@ -7,11 +7,22 @@ from epos_lightning.geometry.camera import (
     scale_intrinsics_to_stride,
     transform_points,
 )
+from epos_lightning.geometry.epnp import EPnPSolution, solve_epnp
+from epos_lightning.geometry.lm import RefinedPose, refine_pose_lm, reprojection_errors, rodrigues
+from epos_lightning.geometry.p3p import P3PSolutions, solve_p3p
 
 __all__ = [
+    "EPnPSolution",
+    "P3PSolutions",
+    "RefinedPose",
     "backproject_depth",
     "output_pixel_centers",
     "project_points",
+    "refine_pose_lm",
+    "reprojection_errors",
+    "rodrigues",
     "scale_intrinsics_to_stride",
+    "solve_epnp",
+    "solve_p3p",
     "transform_points",
 ]

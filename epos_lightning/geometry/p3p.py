@@ -185,6 +185,17 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     y = torch.where(finite[..., None, None], bearings, torch.eye(3, dtype=dtype, device=device))
     x = torch.where(finite[..., None, None], points_3d, torch.eye(3, dtype=dtype, device=device))
     y = y / _norm(y).unsqueeze(-1).clamp_min(tiny)
+    area = _norm(_cross(x[..., 1, :] - x[..., 0, :], x[..., 2, :] - x[..., 0, :]))
+    size = (x - x.mean(-2, keepdim=True)).pow(2).flatten(-2).sum(-1)
+    ray_sep = torch.stack([_norm(_cross(y[..., i, :], y[..., j, :])) for i, j in ((0, 1), (0, 2), (1, 2))], -1)
+    nondegenerate = finite & (area > 1e3 * eps * size) & (size > 0) & (ray_sep.amin(-1) > 1e-9)
+    # Degenerate samples (collinear or coincident points, repeated rays, padding) would drive the algebra into
+    # denormal numbers, which are ~10x slower on CPU; solve a well-posed stand-in instead and mark it invalid.
+    x_ref = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=dtype, device=device)
+    y_ref = x_ref + torch.tensor([0.1, 0.2, 3.0], dtype=dtype, device=device)
+    y_ref = y_ref / _norm(y_ref).unsqueeze(-1)
+    x = torch.where(nondegenerate[..., None, None], x, x_ref)
+    y = torch.where(nondegenerate[..., None, None], y, y_ref)
     y1, y2, y3 = y[..., 0, :], y[..., 1, :], y[..., 2, :]
     x1, x2, x3 = x[..., 0, :], x[..., 1, :], x[..., 2, :]
 
@@ -192,8 +203,6 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     a13 = _dot(x1 - x3, x1 - x3)
     a23 = _dot(x2 - x3, x2 - x3)
     scale = ((a12 + a13 + a23) / 3).clamp_min(tiny)
-    area = _cross(x2 - x1, x3 - x1).norm(dim=-1)
-    nondegenerate = finite & (area > 1e3 * eps * scale)
     a12, a13, a23 = a12 / scale, a13 / scale, a23 / scale
     b12, b13, b23 = -_dot(y1, y2), -_dot(y1, y3), -_dot(y2, y3)  # half of the paper's b_ij
 
