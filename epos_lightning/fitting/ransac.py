@@ -163,15 +163,16 @@ def fit_poses(
     chunk_iterations: int = 64,
     presample_size: int = 128,
     candidates_per_chunk: int = 8,
-    local_optimization: Literal["none", "lsq", "graph"] = "lsq",
+    local_optimization: Literal["none", "lsq", "graph"] = "none",
     lo_iterations: int = 3,
     lo_max_points: int = 256,
     spatial_coherence_weight: float = 0.1,
-    refine_rounds: int = 6,
-    refine_iterations: int = 4,
+    refine_rounds: int = 10,
+    refine_iterations: int = 3,
     refine_tau_px: float | None = None,
     refine_max_points: int | None = None,
     reassign: bool = True,
+    reassign_rounds: int = 2,
     seed: int = 0,
 ) -> PoseFitResult:
     """Estimate up to ``max_instances[b]`` poses of one object from each problem's 2D-3D correspondences.
@@ -210,6 +211,7 @@ def fit_poses(
         refine_tau_px: inlier threshold of the final refinement (default: the effective threshold).
         refine_max_points: at most this many inliers (fixed random choice) per LM of the final refinement.
         reassign: PEARL-like re-assignment of pixels to instances and refit when several were found.
+        reassign_rounds: re-assignment + LM rounds.
         seed: seed of the sampler; results are deterministic for a seed.
 
     Returns:
@@ -322,7 +324,7 @@ def fit_poses(
 
     if reassign and I > 1:
         _reassign_and_refit(probs, ok, R_out, t_out, found, tau=tau if refine_tau_px is None else refine_tau_px,
-                            rounds=refine_rounds,
+                            rounds=reassign_rounds,
                             iterations=refine_iterations)
 
     # Final scores and inlier counts over all pixels of the problem.
@@ -573,7 +575,7 @@ def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: t
     pixels = PixelIndex(p.pixels.index[idx], p.pixels.num_slots, p.pixels.num_pixels[idx])
     Rs, ts, fs = R[idx], t[idx], found[idx]
     I = Rs.shape[1]
-    for _ in range(max(rounds - 1, 1)):
+    for _ in range(rounds):
         e2 = _errors(Rs, ts, u, X, K)
         e2 = torch.where(fs.unsqueeze(-1), e2, torch.full_like(e2, float("inf")))
         w = _inlier_weights(e2, pixels, v, tau)  # per instance, best correspondence of each pixel
