@@ -50,6 +50,7 @@ class EposModule(LightningModule):
         backbone_weights: optional local file with backbone weights; nothing is downloaded.
         freeze_bn: batch-norm statistics frozen, affine trainable (the paper's setting; see ``EposNet``).
         frozen_stages: backbone stages (0..5) without gradient.
+        bn_momentum: momentum of the trainable batch norms' running statistics.
         fragment_sizes: optional (m, n) fragment sizes h in mm (a nested list or a tensor), for the coordinate
             error in mm; stored as the buffer ``fragment_sizes_mm`` (NaN when unknown), not as a hyper-parameter.
         fragment_centers: optional (m, n, 3) fragment centres g in mm (model frame), for the inference path's
@@ -76,6 +77,7 @@ class EposModule(LightningModule):
         backbone_weights: str | None = None,
         freeze_bn: bool = True,
         frozen_stages: int = 0,
+        bn_momentum: float = 0.1,
         fragment_sizes: list[list[float]] | torch.Tensor | None = None,
         fragment_centers: list[list[list[float]]] | torch.Tensor | None = None,
         lambda1: float = 1.0,
@@ -100,7 +102,7 @@ class EposModule(LightningModule):
             raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps!r}")
         self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
         self.net = EposNet(num_objects, num_fragments, backbone=backbone, weights=backbone_weights,
-                           freeze_bn=freeze_bn, frozen_stages=frozen_stages)
+                           freeze_bn=freeze_bn, frozen_stages=frozen_stages, bn_momentum=bn_momentum)
         if fragment_sizes is None:
             sizes = torch.full((num_objects, num_fragments), float("nan"))
         else:

@@ -220,6 +220,8 @@ class EposNet(nn.Module):
             function, and a batch of 1 works. It also trains from random initialisation (a toy overfit with Adam
             reached the same loss either way), whereas trained statistics lag behind the weights in short runs
             (MobileNetV3's batch-norm momentum is 0.01), so evaluation after a few hundred steps can be far off.
+        bn_momentum: running-statistics momentum of every trainable batch norm (torchvision's MobileNetV3 uses
+            0.01, which lets the statistics trail the weights for thousands of steps when training from scratch).
         frozen_stages: number of backbone stages (0..5) whose parameters get no gradient; stage 0 is the stem,
             stage 1 ends at stride 4. Their batch norms are frozen too.
         aspp_dropout: dropout after the ASPP projection (the original: keep_prob 0.9).
@@ -238,6 +240,7 @@ class EposNet(nn.Module):
         freeze_bn: bool = True,
         frozen_stages: int = 0,
         aspp_dropout: float = 0.1,
+        bn_momentum: float = 0.1,
         head_init_std: float = 0.01,
     ):
         super().__init__()
@@ -284,6 +287,9 @@ class EposNet(nn.Module):
         for stage in self.backbone.stages[:frozen_stages]:
             for p in stage.parameters():
                 p.requires_grad_(False)
+        for sub in self.modules():
+            if isinstance(sub, nn.modules.batchnorm._BatchNorm):
+                sub.momentum = bn_momentum
         self.train()
 
     # -- modes -----------------------------------------------------------------------------------------------
