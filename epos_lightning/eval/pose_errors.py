@@ -54,6 +54,11 @@ def _symmetric_points(points: torch.Tensor, sym_R: torch.Tensor, sym_t: torch.Te
     return transform_points(sym_R, sym_t, points.expand(sym_R.shape[0], -1, -1))
 
 
+def _nan_to_inf(x: torch.Tensor) -> torch.Tensor:
+    """NaN (an undefined error, e.g. a projection at z = 0) becomes inf, which matches no threshold."""
+    return torch.where(torch.isnan(x), torch.full_like(x, float("inf")), x)
+
+
 def _chunks(num_pairs: int, num_syms: int, num_points: int):
     step = max(1, _CHUNK_ELEMENTS // max(1, num_syms * num_points * 3))
     for i in range(0, num_pairs, step):
@@ -88,7 +93,7 @@ def mssd(R_est: torch.Tensor, t_est: torch.Tensor, R_gt: torch.Tensor, t_gt: tor
     if diameter is not None:
         far = torch.linalg.vector_norm(t_est - t_gt, dim=-1) >= diameter
         out = torch.where(far, torch.full_like(out, float("inf")), out)
-    return torch.nan_to_num(out, nan=float("inf"))
+    return _nan_to_inf(out)
 
 
 def _project_folded(M: torch.Tensor, m: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -141,21 +146,21 @@ def mspd(R_est: torch.Tensor, t_est: torch.Tensor, R_gt: torch.Tensor, t_gt: tor
             est = _project_folded(M_est[sl], m_est[sl], points)  # (p, V, 2)
             gt = _project_folded(M_gt[sl], m_gt[sl], points)  # (p, S, V, 2)
             out[sl] = torch.linalg.vector_norm(gt - est.unsqueeze(1), dim=-1).amax(-1).amin(-1)
-        return torch.nan_to_num(out, nan=float("inf"))
+        return _nan_to_inf(out)
     sub = points[torch.linspace(0, num_v - 1, _BOUND_POINTS, device=points.device).round().long()]
     max_block = max(1, _CHUNK_ELEMENTS // (num_v * 3))
     for i in range(n):
         est = _project_folded(M_est[i], m_est[i], points)  # (V, 2)
         gt_sub = _project_folded(M_gt[i], m_gt[i], sub)  # (S, b, 2)
         est_sub = _project_folded(M_est[i], m_est[i], sub)
-        bound = torch.nan_to_num(torch.linalg.vector_norm(gt_sub - est_sub, dim=-1).amax(-1), nan=float("inf"))
+        bound = _nan_to_inf(torch.linalg.vector_norm(gt_sub - est_sub, dim=-1).amax(-1))
         order = torch.argsort(bound)
         bounds_sorted = bound[order].tolist()
         best, j, block = float("inf"), 0, 4
         while j < num_s and bounds_sorted[j] < best:
             idx = order[j:j + block]
             gt = _project_folded(M_gt[i, idx], m_gt[i, idx], points)  # (b, V, 2)
-            err = torch.nan_to_num(torch.linalg.vector_norm(gt - est, dim=-1).amax(-1), nan=float("inf"))
+            err = _nan_to_inf(torch.linalg.vector_norm(gt - est, dim=-1).amax(-1))
             best = min(best, float(err.min()))
             j, block = j + block, min(2 * block, max_block)
         out[i] = best
