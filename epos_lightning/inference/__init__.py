@@ -7,4 +7,7 @@ from epos_lightning.inference.correspondences import (
     group_problems,
 )
 
-__all__ = ["Correspondences", "FittingProblems", "establish_correspondences", "group_problems"]
+from epos_lightning.inference.estimator import PoseEstimates, PoseEstimator, StageTimes
+
+__all__ = ["Correspondences", "FittingProblems", "PoseEstimates", "PoseEstimator", "StageTimes",
+           "establish_correspondences", "group_problems"]

@@ -1,0 +1,66 @@
+"""The inference path end to end on perfect (oracle) outputs: the GT poses come back, which also proves that the
+correspondences' 2D points, the stride rule and the fitter agree on one pixel convention."""
+
+import numpy as np
+import pytest
+import torch
+
+from epos_lightning.data.datasets import SyntheticScenes
+from epos_lightning.geometry.camera import project_points, transform_points
+from epos_lightning.inference import PoseEstimator
+from epos_lightning.inference.oracle import OracleNet
+from epos_lightning.objects import furthest_point_fragments
+from epos_lightning.objects.procedural import procedural_objects
+
+pytestmark = pytest.mark.render
+
+
+@pytest.fixture(scope="module")
+def batch_and_frags():
+    models = procedural_objects(["lbracket", "box", "mug", "cube"])
+    frags = [furthest_point_fragments(m.vertices, 16) for m in models]
+    ds = SyntheticScenes(models, frags, num_samples=2, width=320, height=240, objects_per_image=(3, 4),
+                         distance_mm=(300, 500), seed=4)
+    samples = [ds[0], ds[1]]
+    batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+    return models, frags, batch
+
+
+def test_oracle_outputs_give_back_the_gt_poses(batch_and_frags):
+    models, frags, batch = batch_and_frags
+    centers = torch.stack([f.centers for f in frags])
+    sizes = torch.stack([f.sizes for f in frags])
+    net = OracleNet(len(models), 16).set_batch(batch)
+    est = PoseEstimator(net, centers, sizes)
+    targets = []
+    for b in range(2):
+        objs = batch["gt_obj"][b][batch["gt_valid"][b] & (batch["gt_visib"][b] >= 0.3)].tolist()
+        targets.append([(k, objs.count(k)) for k in sorted(set(objs))])
+    out = est(batch["image"], batch["K"], targets)
+    assert out.times.network >= 0 and out.times.fitting > 0
+    assert len(out.score) == sum(c for t in targets for _, c in t)
+    for e in range(len(out.score)):
+        b, k = int(out.image[e]), int(out.obj[e])
+        m = models[k]
+        pts = torch.as_tensor(np.asarray(m.vertices[:: max(1, len(m.vertices) // 500)]), dtype=torch.float32)
+        uv = project_points(transform_points(out.R_m2c[e], out.t_m2c[e], pts)[None], batch["K"][b][None])[0]
+        # The best-matching GT instance of that object (symmetric objects: compare reprojections, MSPD-style).
+        errs = []
+        for g in torch.nonzero((batch["gt_obj"][b] == k) & batch["gt_valid"][b]).flatten().tolist():
+            uv_gt = project_points(transform_points(batch["gt_R"][b, g], batch["gt_t"][b, g], pts)[None],
+                                   batch["K"][b][None])[0]
+            errs.append(float((uv - uv_gt).norm(dim=1).max()))
+        assert min(errs) < 2.0, f"image {b}, object {k}: max reprojection error {min(errs):.2f} px"
+        assert 0 < float(out.score[e]) <= 1
+
+
+def test_bad_targets(batch_and_frags):
+    models, frags, batch = batch_and_frags
+    est = PoseEstimator(OracleNet(len(models), 16).set_batch(batch), torch.stack([f.centers for f in frags]),
+                        torch.stack([f.sizes for f in frags]))
+    with pytest.raises(ValueError, match="object index 9"):
+        est(batch["image"], batch["K"], [[(9, 1)], []])
+    with pytest.raises(ValueError, match="one list per image"):
+        est(batch["image"], batch["K"], [[(0, 1)]])
+    none = est(batch["image"], batch["K"], [[], []])
+    assert len(none.score) == 0
