@@ -173,6 +173,7 @@ def fit_poses(
     refine_max_points: int | None = None,
     reassign: bool = True,
     reassign_rounds: int = 2,
+    p3p_dtype: torch.dtype | None = None,
     seed: int = 0,
 ) -> PoseFitResult:
     """Estimate up to ``max_instances[b]`` poses of one object from each problem's 2D-3D correspondences.
@@ -212,6 +213,8 @@ def fit_poses(
         refine_max_points: at most this many inliers (fixed random choice) per LM of the final refinement.
         reassign: PEARL-like re-assignment of pixels to instances and refit when several were found.
         reassign_rounds: re-assignment + LM rounds.
+        p3p_dtype: precision of the P3P algebra (None: that of the inputs; the few near-tangent solutions that
+            single precision loses made no difference on the benchmark; see :func:`solve_p3p`).
         seed: seed of the sampler; results are deterministic for a seed.
 
     Returns:
@@ -305,7 +308,7 @@ def fit_poses(
                                         spatial_coherence_weight=spatial_coherence_weight,
                                         refine_rounds=refine_rounds, refine_iterations=refine_iterations,
                                         lo_max_points=lo_max_points, refine_tau_px=refine_tau_px,
-                                        refine_max_points=refine_max_points, gen=gen)
+                                        refine_max_points=refine_max_points, p3p_dtype=p3p_dtype, gen=gen)
         e2 = _errors(state.R.unsqueeze(1), state.t.unsqueeze(1), sub.u, sub.X, sub.K)
         w = _inlier_weights(e2, sub.pixels, active_valid[idx], tau)[:, 0]
         npx = _count_inlier_pixels(w.unsqueeze(1), sub.pixels)[:, 0]
@@ -375,7 +378,8 @@ def _sample_triplets(p: _Problems, valid: torch.Tensor, start_iter: int, n: int,
     return torch.gather(p.order, 1, ranks.view(B, -1)).view(B, n, 3)
 
 
-def _hypotheses(p: _Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2: float):
+def _hypotheses(p: _Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2: float,
+                p3p_dtype: torch.dtype | None):
     """P3P poses of the sampled triplets after the degeneracy tests: R (B, 4n, 3, 3), t (B, 4n, 3), ok (B, 4n)."""
     B, n, _ = tri.shape
     u3 = _take(p.u, tri)  # (B, n, 3, 2)
@@ -390,7 +394,7 @@ def _hypotheses(p: _Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2:
     cr = _cross(e1, e2).norm(dim=-1)
     noncollinear = cr > 1e-3 * e1.norm(dim=-1) * e2.norm(dim=-1) + 1e-9
     good = v3 & distinct & (area2d >= max(tau_t_px2, 1e-6)) & noncollinear
-    sol = solve_p3p(y3, X3)
+    sol = solve_p3p(y3, X3, compute_dtype=p3p_dtype)
     det = torch.linalg.det(sol.R_m2c)
     ok = sol.valid & good.unsqueeze(-1) & (det > 0.95)
     return sol.R_m2c.reshape(B, 4 * n, 3, 3), sol.t_m2c.reshape(B, 4 * n, 3), ok.reshape(B, 4 * n)
@@ -485,7 +489,8 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
                      prosac_blend_fraction: float, chunk_iterations: int, candidates_per_chunk: int,
                      local_optimization: str, lo_iterations: int, spatial_coherence_weight: float,
                      refine_rounds: int, refine_iterations: int, lo_max_points: int,
-                     refine_tau_px: float | None, refine_max_points: int | None, gen: torch.Generator):
+                     refine_tau_px: float | None, refine_max_points: int | None,
+                     p3p_dtype: torch.dtype | None, gen: torch.Generator):
     B = valid.shape[0]
     device, dtype = p.u.device, p.u.dtype
     R_best = torch.eye(3, dtype=dtype, device=device).repeat(B, 1, 1)
@@ -508,7 +513,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         everyone = bool(running.all())
         sp = p if everyone else _index_problems(p, ridx)
         sv = valid if everyone else valid[ridx]
-        R, t, ok = _hypotheses(sp, sv, tri_all if everyone else tri_all[ridx], tau_t_px2)
+        R, t, ok = _hypotheses(sp, sv, tri_all if everyone else tri_all[ridx], tau_t_px2, p3p_dtype)
         # Drop the invalid slots (degenerate samples, missing P3P roots) before scoring.
         nh = max(int(ok.sum(1).max().item()), 1)
         keep = ok.to(torch.int8).topk(nh, dim=1, sorted=False).indices

@@ -150,13 +150,16 @@ def _frame(d1: torch.Tensor, d2: torch.Tensor) -> torch.Tensor:
     return torch.stack([e1, _cross(e3, e1), e3], dim=-1)
 
 
-def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int = 3) -> P3PSolutions:
+def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int = 3,
+              compute_dtype: torch.dtype | None = torch.float64) -> P3PSolutions:
     """All poses mapping three model points onto three camera rays.
 
     Args:
         bearings: unit (or any positive-length) viewing rays ``K^-1 [u, v, 1]`` of the three image points.
         points_3d: the three model points (any unit; mm in this project).
         newton_steps: Gauss-Newton polish steps on the depths.
+        compute_dtype: precision of the internal algebra (None: that of the input). Double precision by default:
+            in single precision about 2% of the solutions (near-tangent conic intersections) are lost.
 
     Returns:
         :class:`P3PSolutions` with ``x_cam = R_m2c @ x + t_m2c``.
@@ -174,8 +177,9 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
         raise ValueError(f"points_3d: expected dtype {bearings.dtype}, got {points_3d.dtype}")
     out_dtype = bearings.dtype
     # The cubic and the plane split are ill-conditioned in single precision (whole solution pairs get lost), so
-    # the solver always works in double precision; its cost is small next to hypothesis scoring.
-    bearings, points_3d = bearings.double(), points_3d.double()
+    # by default the solver works in double precision.
+    if compute_dtype is not None:
+        bearings, points_3d = bearings.to(compute_dtype), points_3d.to(compute_dtype)
     dtype, device = bearings.dtype, bearings.device
     tiny = torch.finfo(dtype).tiny
     eps = torch.finfo(dtype).eps
