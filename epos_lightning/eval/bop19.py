@@ -191,7 +191,7 @@ class ErrorScores:
     """Scores of one error type.
 
     Attributes:
-        thresholds: correctness thresholds (VSD and MSSD: fractions of the diameter, the latter of the MSSD;
+        thresholds: correctness thresholds (VSD: theta, on the VSD error; MSSD: fractions of the object diameter;
             MSPD: px at 640 px width).
         taus: VSD only, the misalignment tolerances (fractions of the diameter).
         recalls: pooled recall per threshold (VSD: one list per tau, each over the thresholds).

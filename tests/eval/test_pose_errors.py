@@ -251,3 +251,24 @@ def test_vsd_rendered_gt_is_zero_and_far_is_one(objects):
         assert e[0, 0, 0] > 0.5 and (e[0, 0, 1:] < 0.1).all()
     finally:
         renderer.delete()
+
+
+def test_mssd_mspd_on_device_match_cpu(objects, device):
+    m = objects["cylinder"]
+    rng = np.random.default_rng(5)
+    R_gt = np.stack([_rot(rng.normal(size=3), 30.0) for _ in range(4)])
+    R_est = np.stack([r @ _rot(rng.normal(size=3), 10.0) for r in R_gt])
+    t_gt = np.array([[0.0, 0, 800]] * 4)
+    t_est = t_gt + rng.normal(scale=5.0, size=(4, 3))
+    sR, st = _syms(m)
+
+    from epos_lightning.eval.bop19 import _hull_vertices
+
+    def run(dev):
+        a = [_t(x).to(dev) for x in (R_est, t_est, R_gt, t_gt)]
+        pts, sr, s_t = _t(m.vertices).to(dev), sR.to(dev), st.to(dev)
+        hull = _t(_hull_vertices(m.vertices)).to(dev)
+        return (mssd(*a, hull, sr, s_t).cpu().numpy(), mspd(*a, _t(K_NP).to(dev), pts, sr, s_t).cpu().numpy())
+
+    for got, ref in zip(run(device), run(torch.device("cpu"))):
+        np.testing.assert_allclose(got, ref, rtol=1e-9)
