@@ -13,6 +13,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -61,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if not re.fullmatch(r"[^_]+_[^_-]+-[^_-]+(-[^_-]+)?(_[^_]+)?", args.results.stem):
+        print(f"warning: {args.results.name}: the BOP toolkit expects results named METHOD_DATASET-SPLIT.csv "
+              f"(no '_' in METHOD); scored anyway", file=sys.stderr)
     out = scores.to_dict()
     out["average_time_per_image"] = average_time_per_image(estimates)
     out["results"] = str(args.results)

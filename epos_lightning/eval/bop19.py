@@ -347,6 +347,29 @@ def score_records(records: Sequence[ImageRecord], error_types: Sequence[str] | N
                        per_object_targets=dict(sorted(per_obj_targets.items())), notes=notes)
 
 
+def gather_records(records: Sequence[ImageRecord]) -> list[ImageRecord]:
+    """Every process's records on every process, each image once (for scoring at the end of a distributed epoch).
+
+    Uses ``torch.distributed.all_gather_object`` when a process group is initialised (the same call on every rank);
+    otherwise returns the records as they are. Images seen by several ranks (a distributed sampler pads its last
+    batch with repeats) are kept once, from the lowest rank.
+    """
+    import torch.distributed as dist
+
+    records = list(records)
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        parts: list = [None] * dist.get_world_size()
+        dist.all_gather_object(parts, records)
+        records = [r for part in parts for r in part]
+    seen, out = set(), []
+    for r in records:
+        key = (int(r.scene_id), int(r.im_id))
+        if key not in seen:
+            seen.add(key)
+            out.append(r)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------------- evaluator
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -202,3 +203,37 @@ def test_mspd_is_scored_at_640_px_width():
     rec = ev.image_record(1, 0, {1: 1}, [1], gt_R, gt_t, [1.0], [1], [1.0], R, est_t + [[dx, 0, 0]], K)
     assert rec.errors["mspd"][0, 0] == pytest.approx(8.0)
     assert ev.score([rec]).scores["mspd"].recalls == [0.0] + [1.0] * 9
+
+
+def _gather_worker(rank: int, world: int, init: str, out_dir: str) -> None:
+    import torch.distributed as dist
+
+    from epos_lightning.eval import gather_records
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    try:
+        # rank 0 scores image 0 (a hit), rank 1 image 1 (a miss) and a padded repeat of image 0
+        hit = _record(1, 0, [1], [True], [1], mssd=[[0.0]], mspd=[[0.0]])
+        miss = _record(1, 1, [1], [True], [1], mssd=[[INF]], mspd=[[INF]])
+        mine = [hit] if rank == 0 else [miss, hit]
+        s = score_records(gather_records(mine))
+        (Path(out_dir) / f"{rank}.json").write_text(json.dumps(s.to_dict()))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.ddp
+def test_gather_records_across_two_processes(tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    from epos_lightning.eval import gather_records
+
+    assert len(gather_records([_record(1, 0, [1], [True], [], np.zeros((0, 1)), np.zeros((0, 1)))])) == 1
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    mp.spawn(_gather_worker, args=(2, f"tcp://127.0.0.1:{port}", str(tmp_path)), nprocs=2, join=True)
+    a, b = (json.loads((tmp_path / f"{r}.json").read_text()) for r in (0, 1))
+    assert a == b and a["ar_mssd"] == 0.5 and a["counts"]["images"] == 2
