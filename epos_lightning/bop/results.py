@@ -41,14 +41,19 @@ def result_filename(method: str, dataset: str, split: str = "test", split_type: 
     return f"{method}_{dataset}-{split}" + (f"-{split_type}" if split_type else "") + ".csv"
 
 
-def _check_times(estimates: list[PoseEstimate], where: str) -> None:
+#: Times of one image may differ by this much (s), as in the toolkit's check_consistent_timings.
+TIME_TOLERANCE_S = 0.001
+
+
+def _check_times(estimates: list[PoseEstimate], where: str, lines: list[int] | None = None) -> None:
     times: dict[tuple[int, int], float] = {}
-    for e in estimates:
+    for n, e in enumerate(estimates):
         key = (e.scene_id, e.im_id)
-        if key in times and times[key] != e.time:
-            raise ValueError(f"{where}: scene {key[0]} image {key[1]} has inconsistent times "
+        if key in times and abs(times[key] - e.time) > TIME_TOLERANCE_S:
+            at = f"line {lines[n]}" if lines is not None else f"estimates[{n}]"
+            raise ValueError(f"{where}: {at}: scene {key[0]} image {key[1]} has inconsistent times "
                              f"({times[key]} and {e.time}); BOP needs one time per image")
-        times[key] = e.time
+        times.setdefault(key, e.time)
 
 
 def write_results_csv(path: str | Path, estimates: list[PoseEstimate]) -> None:
@@ -80,7 +85,7 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
         raise FileNotFoundError(f"{path}: results file not found")
     text = path.read_text(encoding="utf-8")
     rows = text.splitlines()
-    out = []
+    out, line_numbers = [], []
     for n, line in enumerate(rows, start=1):
         if n == 1 and line.strip().replace(" ", "") == HEADER:
             continue
@@ -112,7 +117,8 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
         if known_obj_ids is not None and obj_id not in known_obj_ids:
             raise ValueError(f"{where}: unknown obj_id {obj_id} (known: {sorted(known_obj_ids)})")
         out.append(PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time))
+        line_numbers.append(n)
     if not out:
         raise ValueError(f"{path}: no estimates")
-    _check_times(out, str(path))
+    _check_times(out, str(path), line_numbers)
     return out

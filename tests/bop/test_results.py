@@ -52,7 +52,7 @@ def test_writer_refuses_bad_estimates_and_writes_nothing(tmp_path):
     ("1,2,3,0.5,1 0 0 0 1 0 0 0,0 0 100,1\n", "line 1: R needs 9"),
     ("1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 100,1\n", "line 1: t needs 3"),
     ("1,2,3,nan,1 0 0 0 1 0 0 0 1,0 0 100,1\n", "line 1: non-finite"),
-    ("1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 100,1\n1,2,4,0.5,1 0 0 0 1 0 0 0 1,0 0 100,2\n", "inconsistent times"),
+    ("1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 100,1\n1,2,4,0.5,1 0 0 0 1 0 0 0 1,0 0 100,2\n", "line 2: .*inconsistent times"),
     ("1,2,99,0.5,1 0 0 0 1 0 0 0 1,0 0 100,1\n", "line 1: unknown obj_id 99"),
     ("", "no estimates"),
 ])
@@ -61,6 +61,12 @@ def test_reader_rejects_bad_files(tmp_path, body, match):
     p.write_text(body)
     with pytest.raises(ValueError, match=match):
         read_results_csv(p, known_obj_ids={3, 4})
+
+
+def test_times_within_a_millisecond_are_consistent(tmp_path):
+    p = tmp_path / "r.csv"
+    p.write_text("1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 100,1.0\n1,2,4,0.5,1 0 0 0 1 0 0 0 1,0 0 100,1.0005\n")
+    assert len(read_results_csv(p)) == 2
 
 
 def test_result_filename():
