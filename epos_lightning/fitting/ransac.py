@@ -10,11 +10,14 @@ set-up (``notes/epos_original.md`` Sec. 6), arranged for batches:
 * verification: every hypothesis of a chunk is first scored on a fixed random subset of the correspondences, the
   best few per problem then get the paper's quality q on all of them (per-pixel maximum of the soft support
   with the truncated threshold ``truncation * tau_r_px``, 6 px by default as in the authors' code);
-* local optimisation of the best-so-far hypothesis after each chunk: least squares (LM) on its per-pixel inliers,
-  optionally with spatially coherent inlier selection (a batched mean-field stand-in for GC-RANSAC's graph cut on
-  the 5D neighbourhood graph ``[u, v, 0.1 x, 0.1 y, 0.1 z]``, radius ``tau_d``); kept only when q improves;
+* optional local optimisation of the best-so-far hypothesis after each chunk: least squares (LM) on its
+  per-pixel inliers, or with spatially coherent inlier selection (a batched mean-field stand-in for GC-RANSAC's
+  graph cut on the 5D neighbourhood graph ``[u, v, 0.1 x, 0.1 y, 0.1 z]``, radius ``tau_d``); kept only when q
+  improves; off by default because the benchmark showed no gain;
 * early stop per problem once q >= ``tau_q`` (checked after every chunk);
-* final EPnP + LM refinement on the inliers; an instance is accepted with at least ``min_inliers`` inlier pixels;
+* final EPnP + LM refinement on the inliers, iterated with inlier re-selection (``refine_rounds``; the rounds,
+  not the LM iterations, are what moves the accuracy); an instance is accepted with at least ``min_inliers``
+  inlier pixels;
 * several instances: after each accepted instance the *whole pixels* it explains are removed and the search
   repeats; then a PEARL-like step assigns every pixel to the instance that explains it best, and refits.
 
@@ -195,7 +198,8 @@ def fit_poses(
         tau_t_px2: minimum 2D triangle area of a sample (px^2).
         tau_d: radius of the 5D neighbourhood graph ([u, v] px and 0.1 * xyz mm) of the spatial-coherence LO.
         min_inliers: minimum inlier pixels of an accepted instance.
-        sampler: ``"prosac"`` (confidence order blending to uniform) or ``"uniform"``.
+        sampler: ``"prosac"`` (confidence order blending to uniform) or ``"uniform"`` (default: PROSAC gave no
+            consistent gain on the benchmark, as for the peers).
         prosac_start_fraction: PROSAC draws first from this top fraction of the correspondences ...
         prosac_blend_fraction: ... growing linearly to all of them after this fraction of the iterations.
         chunk_iterations: iterations of the first batched step; each next step doubles (early stop and LO are
@@ -203,7 +207,9 @@ def fit_poses(
         presample_size: correspondences of the pre-scoring subset.
         candidates_per_chunk: hypotheses per problem and chunk that get the full quality.
         local_optimization: ``"none"``, ``"lsq"`` (LM on the inliers) or ``"graph"`` (LM on spatially coherent
-            inliers).
+            inliers) after each chunk. Off by default: with the final refinement below, neither variant helped on
+            ``scripts/bench_fitting.py`` (they lift the q of wrong hypotheses over tau_q, which then stop the
+            search early), and ``"graph"`` costs ~15x the run time.
         lo_iterations: inlier re-selection rounds of one local optimisation.
         lo_max_points: at most this many inliers (a fixed random choice) enter the LM of a local optimisation.
         spatial_coherence_weight: weight of the neighbourhood term of the ``"graph"`` inlier selection.
@@ -297,7 +303,7 @@ def fit_poses(
             break
         idx = todo.nonzero().squeeze(1)
         sub = _subset_problems(probs, idx, conf, active_valid)
-        state, extra = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q,
+        state = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q,
                                         min_iterations=min_iterations, tau_t_px2=tau_t_px2,
                                         tau_d=tau_d, max_iterations=max_iterations, sampler=sampler,
                                         prosac_start_fraction=prosac_start_fraction,
@@ -320,9 +326,10 @@ def fit_poses(
         stopped[idx] = ~acc
         iters[idx, k] = state.iterations
         # Remove the whole pixels this instance explains (also its symmetric alternatives there).
-        px_expl = torch.zeros(len(idx), pixels.num_slots + 1, dtype=torch.bool, device=device)
-        px_expl.scatter_reduce_(1, pixels.index[idx], (w > 0) & acc.unsqueeze(1), reduce="amax", include_self=True)
-        explained = torch.gather(px_expl, 1, pixels.index[idx])
+        px_expl = torch.zeros(len(idx), pixels.num_slots + 1, dtype=torch.long, device=device)
+        px_expl.scatter_reduce_(1, pixels.index[idx], ((w > 0) & acc.unsqueeze(1)).long(), reduce="amax",
+                                include_self=True)
+        explained = torch.gather(px_expl, 1, pixels.index[idx]) > 0
         active_valid[idx] = active_valid[idx] & ~explained
 
     if reassign and I > 1:
@@ -516,7 +523,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         R, t, ok = _hypotheses(sp, sv, tri_all if everyone else tri_all[ridx], tau_t_px2, p3p_dtype)
         # Drop the invalid slots (degenerate samples, missing P3P roots) before scoring.
         nh = max(int(ok.sum(1).max().item()), 1)
-        keep = ok.to(torch.int8).topk(nh, dim=1, sorted=False).indices
+        keep = ok.to(dtype).topk(nh, dim=1, sorted=False).indices
         R, t, ok = _take(R, keep), _take(t, keep), torch.gather(ok, 1, keep)
         # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
         us, Xs = _take(sp.u, sp.subset), _take(sp.X, sp.subset)
@@ -559,7 +566,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
                              refine_iterations, True, graph_w, tau_d, 0.9, max_points=refine_max_points,
                              tau_select=refine_tau_px)
         R_best[hi], t_best[hi], q_best[hi] = Rf, tf, qf
-    return _SearchState(R_best, t_best, q_best, iters), None
+    return _SearchState(R_best, t_best, q_best, iters)
 
 
 def _index_problems(p: _Problems, idx: torch.Tensor) -> _Problems:
