@@ -429,28 +429,40 @@ def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
             accept_ratio: float, max_points: int | None = None, tau_select: float | None = None):
     """Iterated inlier selection + LM from (R, t) (B poses); keeps a result only if q >= accept_ratio * q."""
     Rb, tb, qb = R, t, q
-    Rc, tc = R, t
-    w_prev = None
+    Rc, tc = R.clone(), t.clone()
+    w_prev = torch.full_like(p.u[..., 0], -1.0)
+    act = torch.arange(R.shape[0], device=R.device)  # problems whose inlier set still changes
     for r in range(rounds):
-        e2 = _errors(Rc.unsqueeze(1), tc.unsqueeze(1), p.u, p.X, p.K)
-        w = _inlier_weights(e2, p.pixels, valid, tau if tau_select is None else tau_select)[:, 0]
-        if w_prev is not None and torch.equal(w, w_prev):
-            break  # the inlier sets are stable: LM would return the same poses
-        w_prev = w
+        if len(act) == 0:
+            break
+        sp = p if len(act) == R.shape[0] else _index_problems(p, act)
+        sv = valid[act]
+        Ra, ta = Rc[act], tc[act]
+        e2 = _errors(Ra.unsqueeze(1), ta.unsqueeze(1), sp.u, sp.X, sp.K)
+        w = _inlier_weights(e2, sp.pixels, sv, tau if tau_select is None else tau_select)[:, 0]
         if graph_weight is not None:
-            w = _coherent_inliers(p, valid, e2[:, 0], w, tau, tau_d, graph_weight)
+            w = _coherent_inliers(sp, sv, e2[:, 0], w, tau, tau_d, graph_weight)
+        # A problem whose inliers did not change would get the same pose again: drop it from later rounds.
+        moving = (w != w_prev[act]).any(1)
+        w_prev[act] = w
+        if not bool(moving.all()):
+            keep = moving.nonzero().squeeze(1)
+            act, w, e2, Ra, ta, sv = act[keep], w[keep], e2[keep], Ra[keep], ta[keep], sv[keep]
+            sp = _index_problems(sp, keep)
+            if len(act) == 0:
+                break
         enough = w.sum(1) >= 6
         if use_epnp and r == 0:
-            ep = solve_epnp(p.u, p.X, p.K, weights=w)
-            e2e = _errors(ep.R_m2c.unsqueeze(1), ep.t_m2c.unsqueeze(1), p.u, p.X, p.K)
-            qe = pose_quality(e2e, p.pixels, tau, valid)[:, 0]
-            take = ep.valid & enough & (qe > qb)
-            Rc = torch.where(take[:, None, None], ep.R_m2c, Rc)
-            tc = torch.where(take[:, None], ep.t_m2c, tc)
-        Rl, tl = _lm_on_inliers(Rc, tc, p.u, p.X, p.K, w, p.rkey, iterations, max_points)
+            ep = solve_epnp(sp.u, sp.X, sp.K, weights=w)
+            e2e = _errors(ep.R_m2c.unsqueeze(1), ep.t_m2c.unsqueeze(1), sp.u, sp.X, sp.K)
+            qe = pose_quality(e2e, sp.pixels, tau, sv)[:, 0]
+            take = ep.valid & enough & (qe > qb[act])
+            Ra = torch.where(take[:, None, None], ep.R_m2c, Ra)
+            ta = torch.where(take[:, None], ep.t_m2c, ta)
+        Rl, tl = _lm_on_inliers(Ra, ta, sp.u, sp.X, sp.K, w, sp.rkey, iterations, max_points)
         fine = enough & torch.isfinite(Rl).all(-1).all(-1) & torch.isfinite(tl).all(-1)
-        Rc = torch.where(fine[:, None, None], Rl, Rc)
-        tc = torch.where(fine[:, None], tl, tc)
+        Rc[act] = torch.where(fine[:, None, None], Rl, Ra)
+        tc[act] = torch.where(fine[:, None], tl, ta)
     e2 = _errors(Rc.unsqueeze(1), tc.unsqueeze(1), p.u, p.X, p.K)
     qc = pose_quality(e2, p.pixels, tau, valid)[:, 0]
     take = qc >= accept_ratio * qb
