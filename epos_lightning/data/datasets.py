@@ -9,6 +9,7 @@ size with K adjusted. Both return the same sample dict (batch-first after collat
     obj_label (h, w) int64 (0 = background, k + 1 = object index k); frag_label (h, w) int64
     frag_coords (h, w, 3) float32; gt_obj (I,) int64 (-1 = padding); gt_R (I, 3, 3); gt_t (I, 3) mm
     gt_valid (I,) bool; gt_visib (I,) float32; scene_id, im_id int64
+    depth_mm (H, W) float32 test depth (0 = missing) and has_depth bool, for VSD in pose validation
 
 with h = H // stride, w = W // stride and I = ``max_instances``. The renderer lives in the dataset but opens its
 GL context lazily in whichever process (DataLoader worker) renders first.
@@ -51,7 +52,7 @@ class _GTDataset(Dataset):
         self.renderer = Renderer([m.mesh for m in models])
 
     def _sample(self, rgb: np.ndarray, K: np.ndarray, instances: list[Instance], visib_fract=None, masks=None,
-                scene_id: int = -1, im_id: int = -1) -> dict[str, torch.Tensor]:
+                scene_id: int = -1, im_id: int = -1, depth_mm: np.ndarray | None = None) -> dict[str, torch.Tensor]:
         if len(instances) > self.max_instances:
             raise ValueError(f"max_instances: image (scene {scene_id}, im {im_id}) has {len(instances)} instances, "
                              f"more than max_instances={self.max_instances}")
@@ -73,6 +74,9 @@ class _GTDataset(Dataset):
             "obj_label": gt.obj_label, "frag_label": gt.frag_label, "frag_coords": gt.frag_coords,
             "gt_obj": gt_obj, "gt_R": gt_R, "gt_t": gt_t, "gt_valid": gt_obj >= 0, "gt_visib": gt_visib,
             "scene_id": torch.tensor(scene_id), "im_id": torch.tensor(im_id),
+            "depth_mm": torch.zeros(self.height, self.width) if depth_mm is None else torch.from_numpy(
+                np.array(depth_mm, dtype=np.float32)),
+            "has_depth": torch.tensor(depth_mm is not None),
         }
 
 
@@ -109,7 +113,7 @@ class SyntheticScenes(_GTDataset):
         n = int(rng.integers(self.objects_per_image[0], self.objects_per_image[1] + 1))
         scene = render_scene(self.renderer, rng, self.K, self.width, self.height, n, self.distance_mm,
                              self.repeat_objects)
-        return self._sample(scene.rgb, self.K, scene.instances, im_id=index)
+        return self._sample(scene.rgb, self.K, scene.instances, im_id=index, depth_mm=scene.depth_mm)
 
 
 class BopScenes(_GTDataset):
@@ -137,6 +141,7 @@ class BopScenes(_GTDataset):
         rgb, K = self.bop.image(key), self.bop.K(key).copy()
         gts, infos = self.bop.gt(key), self.bop.gt_info(key)
         masks = self.bop.masks_visib(key) if self.use_masks_visib else None
+        depth = self.bop.depth(key) if self.bop.has_depth(key) else None
         keep = [k for k, g in enumerate(gts) if g["obj_id"] in self.index_of]
         instances = [Instance(self.index_of[gts[k]["obj_id"]], gts[k]["cam_R_m2c"], gts[k]["cam_t_m2c"])
                      for k in keep]
@@ -156,6 +161,9 @@ class BopScenes(_GTDataset):
             if masks is not None:
                 masks = [F.interpolate(torch.from_numpy(m)[None, None].float(), size=(self.height, self.width),
                                        mode="nearest")[0, 0].bool().numpy() for m in masks]
+            if depth is not None:
+                depth = F.interpolate(torch.from_numpy(depth)[None, None], size=(self.height, self.width),
+                                      mode="nearest")[0, 0].numpy()
         if masks is not None:
             masks = [masks[k] for k in keep]
-        return self._sample(rgb, K, instances, visib, masks, key.scene_id, key.im_id)
+        return self._sample(rgb, K, instances, visib, masks, key.scene_id, key.im_id, depth)

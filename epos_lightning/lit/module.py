@@ -67,6 +67,12 @@ class EposModule(LightningModule):
             logs panels of its first batch.
         head_mode: ``"gathered"`` (fragment heads only for the GT object at foreground pixels) or ``"full"``
             (dense heads, then sliced; memory grows with m; for comparison only).
+        pose_validation: run the whole inference (correspondences, fitting) in validation and log the BOP19
+            average recalls (``val/ar``, ``val/ar_vsd``, ``val/ar_mssd``, ``val/ar_mspd``) and pose overlays.
+        pose_val_images: images per validation epoch (and rank) that get pose validation.
+        tau_b: relative fragment threshold of the correspondences (paper: 0.5).
+        pose_max_correspondences: cap per (image, object), highest confidence first (None: no cap).
+        fit_max_iterations: tau_i of the fitter (paper: 400).
     """
 
     def __init__(
@@ -92,6 +98,11 @@ class EposModule(LightningModule):
         tau_a: float = 0.1,
         log_images_every_n_steps: int = 500,
         head_mode: HeadMode = "gathered",
+        pose_validation: bool = False,
+        pose_val_images: int = 16,
+        tau_b: float = 0.5,
+        pose_max_correspondences: int | None = 4000,
+        fit_max_iterations: int = 400,
     ):
         super().__init__()
         if optimizer not in ("sgd", "adam", "adamw"):
@@ -120,6 +131,11 @@ class EposModule(LightningModule):
                 raise ValueError("fragment_centers: expected finite coordinates in mm")
         self.register_buffer("fragment_centers_mm", centers)
         self._val_stats: torch.Tensor | None = None
+        self._evaluator = None
+        self._pose_records: list = []
+        self._pose_images = 0
+        self._pose_times: list = []
+        self.last_pose_scores = None
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint trained for another object set, fragment count or backbone, naming the setting."""
@@ -206,14 +222,89 @@ class EposModule(LightningModule):
             self._log_panels(batch, out, metrics, "val")
         self.pose_validation_step(batch, batch_idx)
 
-    # == POSE-LEVEL VALIDATION HOOK (later issue) =============================================================
-    def pose_validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        """Pose-level validation of one batch; a no-op until the fitting and BOP evaluation land.
+    # == pose-level validation =============================================================================
+    def _pose_evaluator(self, batch: dict[str, torch.Tensor]):
+        if self._evaluator is None:
+            from epos_lightning.eval import Bop19Evaluator
 
-        The intended body: ``self.net.forward_infer(batch["image"], self.hparams.tau_a)`` -> correspondences
-        (``epos_lightning.inference``) -> ``fit_poses`` -> BOP errors against ``gt_obj``/``gt_R``/``gt_t``/
-        ``gt_valid``, accumulated for :meth:`on_validation_epoch_end`.
-        """
+            dm = getattr(self.trainer, "datamodule", None)
+            models = getattr(dm, "models", None)
+            if models is None or len(models) != self.hparams.num_objects:
+                raise ValueError("model.pose_validation: needs a DataModule with the object models (`models`, one "
+                                 f"per object: {self.hparams.num_objects}), such as EposDataModule")
+            errors = ("vsd", "mssd", "mspd") if bool(batch["has_depth"].all()) else ("mssd", "mspd")
+            self._evaluator = Bop19Evaluator(models, im_width=int(batch["image"].shape[-1]), error_types=errors)
+        return self._evaluator
+
+    def pose_validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        """Full inference (correspondences + fitting) on up to ``pose_val_images`` validation images per epoch;
+        BOP19 errors are accumulated as per-image records for :meth:`pose_validation_epoch_end`."""
+        hp = self.hparams
+        if not hp.pose_validation or self.trainer.sanity_checking:
+            return
+        take = min(batch["image"].shape[0], hp.pose_val_images - self._pose_images)
+        if take <= 0:
+            return
+        from epos_lightning.inference import PoseEstimator
+        from epos_lightning.render.renderer import Instance
+        from epos_lightning.vis import draw_pose_overlay
+
+        evaluator = self._pose_evaluator(batch)
+        obj_ids = [m.obj_id for m in evaluator.models]
+        targets = []
+        for b in range(take):
+            ok = batch["gt_valid"][b] & (batch["gt_visib"][b] >= 0.1)
+            objs = batch["gt_obj"][b][ok].tolist()
+            targets.append([(k, objs.count(k)) for k in sorted(set(objs))])
+        estimator = PoseEstimator(self.net, self.fragment_centers_mm, self.fragment_sizes_mm, tau_a=hp.tau_a,
+                                  tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
+                                  max_iterations=hp.fit_max_iterations)
+        est = estimator(batch["image"][:take], batch["K"][:take], targets)
+        panels = []
+        for b in range(take):
+            valid = batch["gt_valid"][b].cpu()
+            sel = (est.image == b).nonzero().flatten()
+            K = batch["K"][b].double().cpu().numpy()
+            record = evaluator.image_record(
+                int(batch["scene_id"][b]), int(batch["im_id"][b]),
+                {obj_ids[k]: c for k, c in targets[b]}, [obj_ids[k] for k in batch["gt_obj"][b][valid].tolist()],
+                batch["gt_R"][b][valid].double().cpu(), batch["gt_t"][b][valid].double().cpu(),
+                batch["gt_visib"][b][valid].double().cpu(), [obj_ids[k] for k in est.obj[sel].tolist()],
+                est.score[sel].double(), est.R_m2c[sel].double(), est.t_m2c[sel].double(), K,
+                depth_mm=batch["depth_mm"][b].cpu().numpy() if "vsd" in evaluator.error_types else None)
+            self._pose_records.append(record)
+            if batch_idx == 0 and b < 4 and self.trainer.is_global_zero and isinstance(self.logger, TensorBoardLogger):
+                gts = [Instance(int(k), R.double().numpy(), t.double().numpy()) for k, R, t in
+                       zip(batch["gt_obj"][b][valid].tolist(), batch["gt_R"][b][valid].cpu(), batch["gt_t"][b][valid].cpu())]
+                ests = [Instance(int(est.obj[e]), est.R_m2c[e].double().numpy(), est.t_m2c[e].double().numpy())
+                        for e in sel.tolist()]
+                panels.append(draw_pose_overlay(batch["image"][b], K, evaluator.renderer, ests, gts))
+        self._pose_images += take
+        self._pose_times.append([est.times.network / take, est.times.correspondences / take,
+                                 est.times.fitting / take, take])
+        if panels:
+            self.logger.experiment.add_images("val/poses", torch.stack(panels), self.global_step)
+
+    def pose_validation_epoch_end(self) -> None:
+        """Gather the records of all ranks, score them by the BOP19 procedure and log the average recalls."""
+        if not self.hparams.pose_validation or self.trainer.sanity_checking:
+            return
+        from epos_lightning.eval import gather_records, score_records
+
+        records = gather_records(self._pose_records)
+        if records:
+            scores = score_records(records)
+            self.last_pose_scores = scores
+            for name in ("ar", "ar_vsd", "ar_mssd", "ar_mspd"):
+                value = getattr(scores, name)
+                if value is not None:
+                    self.log(f"val/{name}", float(value), rank_zero_only=True)
+            if self._pose_times:
+                t = torch.tensor(self._pose_times, dtype=torch.float64)
+                w = t[:, 3] / t[:, 3].sum()
+                for i, stage in enumerate(("network", "correspondences", "fitting")):
+                    self.log(f"val/seconds_per_image_{stage}", float((t[:, i] * w).sum()), rank_zero_only=True)
+        self._pose_records, self._pose_images, self._pose_times = [], 0, []
 
     def on_validation_epoch_end(self) -> None:
         """Log the epoch's pixel metrics from counts summed over batches and ranks, then the pose-level ones."""
@@ -234,10 +325,6 @@ class EposModule(LightningModule):
         self._val_stats = None
         self.pose_validation_epoch_end()
 
-    def pose_validation_epoch_end(self) -> None:
-        """Reduce what :meth:`pose_validation_step` accumulated (e.g. log ``val/ar``); a no-op for now."""
-
-    # =========================================================================================================
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> EposSparseOutput:
         image = batch["image"] if isinstance(batch, dict) else batch

@@ -44,3 +44,32 @@ def test_overfits_four_images():
         out = module.net.forward_train(batch["image"], batch["obj_label"])
     metrics = pixel_metrics(out, batch["obj_label"], batch["frag_label"], batch["frag_coords"])
     assert metrics.obj_iou > 0.9, float(metrics.obj_iou)
+
+
+def test_pose_validation_logs_bop_recalls(tmp_path):
+    """Pose validation runs the whole inference on validation batches and logs the BOP19 recalls (an untrained
+    network: the numbers are near zero, the plumbing is what is tested)."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from epos_lightning.data.datamodule import EposDataModule
+
+    dm = EposDataModule(image_width=96, image_height=64, num_fragments=4, train_samples=2, val_samples=3,
+                        batch_size=2, num_workers=0, fragment_cache_dir=str(tmp_path / "cache"),
+                        objects_per_image=(1, 2), distance_mm=(250, 350))
+    module = EposModule(num_objects=dm.num_objects, num_fragments=4, backbone="mobilenet_v3_large",
+                        fragment_sizes=dm.fragment_sizes, fragment_centers=dm.fragment_centers,
+                        pose_validation=True, pose_val_images=3, log_images_every_n_steps=0,
+                        pose_max_correspondences=300, fit_max_iterations=50)
+    logger = TensorBoardLogger(tmp_path, name="t", default_hp_metric=False)
+    trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=logger, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0)
+    trainer.fit(module, dm)
+    scores = module.last_pose_scores
+    assert scores is not None and scores.num_images == 3
+    assert set(scores.errors_computed) == {"vsd", "mssd", "mspd"}  # synthetic validation images carry depth
+    assert 0.0 <= scores.ar <= 1.0
+    tags = EventAccumulator(logger.log_dir, size_guidance={"images": 0}).Reload().Tags()
+    for tag in ("val/ar", "val/ar_vsd", "val/ar_mssd", "val/ar_mspd", "val/seconds_per_image_fitting"):
+        assert tag in tags["scalars"], tags["scalars"]
+    assert "val/poses" in tags["images"]
