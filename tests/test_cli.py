@@ -86,3 +86,29 @@ def test_paper_configs_build(tmp_path, lmo_dev, name):
     assert hp.backbone == "resnet101" and hp.num_fragments == 64 and hp.num_objects == 3
     assert hp.optimizer == "sgd" and hp.lr == 1e-4 and hp.freeze_bn
     assert cli.datamodule.image_width == 640 and cli.model.hparams.max_steps == 200000
+
+
+def test_predict_writes_bop_csv_and_overlays_then_eval(tmp_path):
+    from epos_lightning.bop import read_results_csv
+    from epos_lightning.data.synthesize import write_bop_dataset
+    from epos_lightning.objects.procedural import procedural_objects
+
+    bop = write_bop_dataset(tmp_path / "bop", procedural_objects(), num_scenes=1, images_per_scene=3,
+                            instances_per_image=(2, 3), width=64, height=48, distance_mm=(200, 300), seed=2)
+    cli = run_cli(["fit", *tiny(tmp_path, "--trainer.max_steps", "1")])
+    ckpt = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+    out = tmp_path / "pred"
+    run_cli(["predict", *tiny(tmp_path), "--data.val_source", str(bop), "--ckpt_path", str(ckpt),
+             "--model.fit_max_iterations", "50",
+             "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
+             f"--trainer.callbacks.out_dir={out}", "--trainer.callbacks.dataset=procedural"])
+    csv = out / "eposlightning_procedural-test.csv"
+    assert (out / "eposlightning_procedural-test_overlays.png").is_file()
+    assert csv.is_file()  # an untrained network still yields poses (poor ones) from its many correspondences
+    ests = read_results_csv(csv, known_obj_ids=set(range(1, 8)))
+    assert {e.im_id for e in ests} <= {0, 1, 2}
+    res = subprocess.run([sys.executable, str(ROOT / "scripts" / "eval_bop.py"), "--results", str(csv),
+                          "--dataset", str(bop)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    scores = json.loads((out / "eposlightning_procedural-test_scores.json").read_text())
+    assert 0.0 <= scores["ar"] <= 1.0

@@ -160,6 +160,14 @@ class EposDataModule(L.LightningDataModule):
             self.setup("validate")
         return [] if self.val_set is None else self._loader(self.val_set, shuffle=False)
 
+    def predict_dataloader(self) -> DataLoader:
+        """The validation images (``val_source``/``val_split``), in order: what ``epos predict`` estimates poses of."""
+        if self.val_set is None:
+            self.setup("validate")
+        if self.val_set is None:
+            raise ValueError("data.val_source: prediction needs a source of images (a BOP dataset folder)")
+        return self._loader(self.val_set, shuffle=False)
+
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         trainer = getattr(self, "trainer", None)
         if self.augmentation is not None and trainer is not None and trainer.training:

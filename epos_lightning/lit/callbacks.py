@@ -2,6 +2,7 @@
 
 ``SampleRecorder`` writes, for each rank, which training samples it saw and a checksum of its final weights
 (``samples_rank{R}.json``): the evidence that a distributed run sharded the data and kept the replicas in sync.
+``BopResultsWriter`` turns ``epos predict`` into a BOP19 results CSV and a PNG grid of pose overlays.
 """
 
 from __future__ import annotations
@@ -10,6 +11,9 @@ from pathlib import Path
 
 import torch
 from lightning.pytorch import Callback
+from lightning.pytorch.callbacks import BasePredictionWriter
+
+from epos_lightning.bop.results import PoseEstimate, result_filename, write_results_csv
 
 from epos_lightning.utils import write_json_atomic
 
@@ -32,4 +36,66 @@ class SampleRecorder(Callback):
                            "weights_checksum": checksum, "global_step": trainer.global_step})
 
 
-__all__ = ["SampleRecorder"]
+
+
+class BopResultsWriter(BasePredictionWriter):
+    """Writes the poses of ``epos predict`` as a BOP19 results CSV (``<method>_<dataset>-<split>.csv``, one time per
+    image: network + correspondences + fitting, the batch's time shared equally) and a PNG grid of pose overlays.
+
+    Args:
+        out_dir: output folder.
+        method: method name (no ``_`` or ``-``); dataset, split: the BOP dataset name and split for the file name.
+        overlays: how many images get an overlay panel in ``<name>_overlays.png`` (0: none).
+    """
+
+    def __init__(self, out_dir: str = "outputs/predict", method: str = "eposlightning", dataset: str = "dataset",
+                 split: str = "test", overlays: int = 16):
+        super().__init__(write_interval="batch")
+        self.out_dir = Path(out_dir)
+        self.filename = result_filename(method, dataset, split)
+        self.overlays = overlays
+        self.estimates: list[PoseEstimate] = []
+        self.panels: list = []
+        self._renderer = None
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
+        from epos_lightning.render.renderer import Instance
+        from epos_lightning.vis import draw_pose_overlay
+
+        dm = trainer.datamodule
+        obj_ids = dm.obj_ids
+        B = batch["image"].shape[0]
+        per_image = prediction.times.total / max(B, 1)
+        for e in range(len(prediction.score)):
+            b = int(prediction.image[e])
+            self.estimates.append(PoseEstimate(int(batch["scene_id"][b]), int(batch["im_id"][b]),
+                                               obj_ids[int(prediction.obj[e])], float(prediction.score[e]),
+                                               prediction.R_m2c[e].double().numpy(),
+                                               prediction.t_m2c[e].double().numpy(), per_image))
+        for b in range(B):
+            if len(self.panels) >= self.overlays:
+                break
+            if self._renderer is None:
+                from epos_lightning.render.renderer import Renderer
+
+                self._renderer = Renderer([m.mesh for m in dm.models])
+            valid = batch["gt_valid"][b].cpu()
+            gts = [Instance(int(k), R.double().numpy(), t.double().numpy()) for k, R, t in
+                   zip(batch["gt_obj"][b][valid].tolist(), batch["gt_R"][b][valid].cpu(), batch["gt_t"][b][valid].cpu())]
+            ests = [Instance(int(prediction.obj[e]), prediction.R_m2c[e].double().numpy(),
+                             prediction.t_m2c[e].double().numpy()) for e in (prediction.image == b).nonzero().flatten()]
+            self.panels.append(draw_pose_overlay(batch["image"][b], batch["K"][b].double().cpu().numpy(),
+                                                 self._renderer, ests, gts))
+
+    def on_predict_end(self, trainer, pl_module) -> None:
+        from epos_lightning.bop.io import write_image
+        from epos_lightning.vis import overlay_grid
+
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / self.filename
+        if self.estimates:
+            write_results_csv(path, self.estimates)
+        if self.panels:
+            write_image(self.out_dir / (path.stem + "_overlays.png"), overlay_grid(self.panels))
+        images = {(e.scene_id, e.im_id) for e in self.estimates}
+        print(f"wrote {len(self.estimates)} estimates of {len(images)} images to {path}")

@@ -251,11 +251,7 @@ class EposModule(LightningModule):
 
         evaluator = self._pose_evaluator(batch)
         obj_ids = [m.obj_id for m in evaluator.models]
-        targets = []
-        for b in range(take):
-            ok = batch["gt_valid"][b] & (batch["gt_visib"][b] >= 0.1)
-            objs = batch["gt_obj"][b][ok].tolist()
-            targets.append([(k, objs.count(k)) for k in sorted(set(objs))])
+        targets = self.batch_targets(batch)[:take]
         estimator = PoseEstimator(self.net, self.fragment_centers_mm, self.fragment_sizes_mm, tau_a=hp.tau_a,
                                   tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
                                   max_iterations=hp.fit_max_iterations)
@@ -326,9 +322,27 @@ class EposModule(LightningModule):
         self.pose_validation_epoch_end()
 
 
-    def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> EposSparseOutput:
-        image = batch["image"] if isinstance(batch, dict) else batch
-        return self(image)
+    def batch_targets(self, batch: dict[str, torch.Tensor]) -> list[list[tuple[int, int]]]:
+        """BOP19 localisation targets of a batch: per image, (object index, count of GT instances with
+        visib_fract >= 0.1)."""
+        targets = []
+        for b in range(batch["image"].shape[0]):
+            ok = batch["gt_valid"][b] & (batch["gt_visib"][b] >= 0.1)
+            objs = batch["gt_obj"][b][ok].tolist()
+            targets.append([(k, objs.count(k)) for k in sorted(set(objs))])
+        return targets
+
+    def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int):
+        """Poses of the batch's targets (``PoseEstimates``); with a bare image tensor, the network output."""
+        if not isinstance(batch, dict):
+            return self(batch)
+        from epos_lightning.inference import PoseEstimator
+
+        hp = self.hparams
+        estimator = PoseEstimator(self.net, self.fragment_centers_mm, self.fragment_sizes_mm, tau_a=hp.tau_a,
+                                  tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
+                                  max_iterations=hp.fit_max_iterations)
+        return estimator(batch["image"], batch["K"], self.batch_targets(batch))
 
     def _log_panels(self, batch, out: EposSparseOutput, metrics: PixelMetrics, stage: str) -> None:
         if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:
