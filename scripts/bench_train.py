@@ -5,6 +5,8 @@ Part 1 runs, for m = 1, 8, 30 objects at n = 64 fragments and 480x640 input (fla
 SGD training step (forward, three-part loss, backward, update) with the fragment and coordinate heads computed
 either densely for all objects ("full", 4mn+m+1 channels at every pixel) or only for the GT object at foreground
 pixels ("gathered"). Part 2 reports images/s of the gathered training step for MobileNetV3 at the demo size.
+Part 3 trains ``configs/demo.yaml`` itself for a few steps through the CLI (data rendered on the fly by the
+DataModule's workers, augmentation, logging) and reports images/s with data included, after a warm-up.
 Every configuration runs in its own subprocess so that its peak memory is its own: on CUDA
 ``torch.cuda.max_memory_allocated``, on CPU the process's peak resident set size (``resource.getrusage``), reported
 as the increase over the state just before the first step (coarse on CPU: the allocator reuses freed blocks), next
@@ -132,6 +134,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--demo-batch", type=int, default=4)
     p.add_argument("--demo-objects", type=int, default=7)
     p.add_argument("--skip-demo", action="store_true")
+    p.add_argument("--demo-config", default="configs/demo.yaml", help="config of part 3 ('' skips it)")
+    p.add_argument("--demo-config-steps", type=int, default=20, help="timed steps of part 3 (after 5 warm-up)")
     # internal: run one configuration and print JSON
     p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--m", type=int, default=1, help=argparse.SUPPRESS)
@@ -166,6 +170,37 @@ def main(argv: list[str] | None = None) -> None:
             print(f"\ndemo training step (mobilenet_v3_large, gathered, m={args.demo_objects}, n={args.fragments}, "
                   f"{args.demo_height}x{args.demo_width}, batch {args.demo_batch}): {r['img_per_s']:.2f} images/s "
                   f"({r['step_s']:.3f} s/step, network only, no data loading)")
+    if args.demo_config:
+        ips, per_step, bs = _demo_config_throughput(args.demo_config, args.demo_config_steps)
+        print(f"{args.demo_config} through the CLI (data rendered on the fly, batch {bs}): {ips:.2f} images/s "
+              f"({per_step:.3f} s/step over {args.demo_config_steps} steps after 5 warm-up, data included)")
+
+
+def _demo_config_throughput(config: str, steps: int) -> tuple[float, float, int]:
+    import tempfile
+
+    from lightning.pytorch import Callback
+
+    from epos_lightning.cli import run_cli
+
+    class StepTimes(Callback):
+        def __init__(self):
+            self.t = []
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            self.t.append(time.perf_counter())
+
+    warm = 5
+    with tempfile.TemporaryDirectory() as tmp:
+        cli = run_cli(["-c", config, "--trainer.max_steps", str(warm + steps), "--trainer.limit_val_batches", "0",
+                       "--trainer.logger.init_args.save_dir", tmp, "--trainer.enable_checkpointing", "false",
+                       "--trainer.callbacks", "[]", "--model.log_images_every_n_steps", "0"], run=False)
+        timer = StepTimes()
+        cli.trainer.callbacks.append(timer)
+        cli.trainer.fit(cli.model, cli.datamodule)
+    per_step = (timer.t[-1] - timer.t[warm - 1]) / steps
+    bs = cli.datamodule.batch_size
+    return bs / per_step, per_step, bs
 
 
 if __name__ == "__main__":

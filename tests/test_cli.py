@@ -42,6 +42,8 @@ def test_fit_logs_checkpoints_and_resumes(tmp_path):
                 "train/frag_acc", "train/lr", "val/loss"):
         assert tag in scalars, (tag, scalars)
     assert any(t.startswith("train/") for t in events.Tags()["images"])
+    assert (log_dir / "hparams.yaml").is_file()
+    assert any(b"_hparams_/session_start_info" in f.read_bytes() for f in log_dir.glob("events.out.tfevents.*"))
     last = log_dir / "checkpoints" / "last.ckpt"
     assert last.is_file() and (log_dir / "config.yaml").is_file()
     resumed = run_cli(["fit", *tiny(tmp_path, "--trainer.max_steps", "3"), "--ckpt_path", str(last)])

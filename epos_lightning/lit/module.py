@@ -202,6 +202,14 @@ class EposModule(LightningModule):
         unit = "coord_err_mm" if metrics.coord_err_mm else "coord_err_norm"
         return {"obj_iou": metrics.obj_iou, "frag_acc": metrics.frag_acc, unit: metrics.coord_err}
 
+    def on_train_start(self) -> None:
+        """Bind TensorBoard's HPARAMS tab to the validation metrics (the loggers' default hp_metric is off)."""
+        if isinstance(self.logger, TensorBoardLogger):
+            metrics = {"val/loss": float("nan"), "val/obj_iou": float("nan")}
+            if self.hparams.pose_validation:
+                metrics.update({"val/ar": float("nan"), "val/ar_mspd": float("nan")})
+            self.logger.log_hyperparams(self.hparams, metrics)
+
     def on_validation_epoch_start(self) -> None:
         self._val_stats = None
 
