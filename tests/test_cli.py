@@ -114,3 +114,36 @@ def test_predict_writes_bop_csv_and_overlays_then_eval(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     scores = json.loads((out / "eposlightning_procedural-test_scores.json").read_text())
     assert 0.0 <= scores["ar"] <= 1.0
+
+
+def test_predict_on_an_image_folder(tmp_path):
+    from epos_lightning.bop import io
+    from epos_lightning.data.synthesize import write_bop_dataset
+    from epos_lightning.objects.procedural import procedural_objects
+
+    bop = write_bop_dataset(tmp_path / "bop", procedural_objects(), num_scenes=1, images_per_scene=2,
+                            instances_per_image=(2, 2), width=128, height=96, distance_mm=(200, 300), seed=3)
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for p in (bop / "test" / "000001" / "rgb").iterdir():
+        (folder / p.name).write_bytes(p.read_bytes())
+    cli = run_cli(["fit", *tiny(tmp_path, "--trainer.max_steps", "1")])
+    ckpt = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+    out = tmp_path / "pred"
+    def args(camera, targets):
+        return ["predict", *tiny(tmp_path), "--data.predict_source", str(folder), "--ckpt_path", str(ckpt),
+                "--data.predict_camera", str(camera), "--data.predict_targets", targets,
+                "--model.fit_max_iterations", "30", "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
+                f"--trainer.callbacks.out_dir={out}"]
+
+    run_cli(args(bop / "camera.json", "{2: 1, 5: 1}"))
+    poses = sorted((out / "poses").glob("*.json"))
+    assert len(poses) == 2
+    rec = json.loads(poses[0].read_text())
+    assert {p["obj_id"] for p in rec["poses"]} <= {2, 5} and len(rec["poses"][0]["R_m2c"]) == 3
+    assert (out / "eposlightning_dataset-test_overlays.png").is_file()
+    with pytest.raises(ValueError, match="unknown obj_ids \\[42\\]"):
+        run_cli(args(bop / "camera.json", "{42: 1}"))
+    io.write_camera(tmp_path / "cam.json", io.read_camera(bop / "camera.json")["K"], 640, 480)
+    with pytest.raises(ValueError, match="000000.png: image is 128x96 but the camera file says 640x480"):
+        run_cli(args(tmp_path / "cam.json", "{2: 1}"))

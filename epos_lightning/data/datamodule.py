@@ -17,7 +17,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from epos_lightning.data.augment import PhotometricAugmentation
-from epos_lightning.data.datasets import BopScenes, SyntheticScenes
+from epos_lightning.data.datasets import BopScenes, ImageFolder, SyntheticScenes
 from epos_lightning.objects.fragments import Fragments, load_or_compute_fragments
 from epos_lightning.objects.model import ObjectModel, load_models
 from epos_lightning.objects.procedural import procedural_objects
@@ -39,6 +39,9 @@ class EposDataModule(L.LightningDataModule):
         augment: photometric augmentation of training batches (kornia), with its strengths below.
         use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
         fragment_cache_dir: where fragments are cached (default ``~/.cache/epos_lightning/fragments``).
+        predict_source: what ``epos predict`` runs on: a BOP dataset folder (split ``val_split``) or a folder of
+            images; default ``val_source``. predict_camera: the camera JSON (fx, fy, cx, cy, width, height) of an
+            image folder. predict_targets: {obj_id: instances} to look for in every image of an image folder.
     """
 
     def __init__(self, objects: str | None = "procedural", object_ids: list[int] | None = None, num_fragments: int = 64,
@@ -50,7 +53,9 @@ class EposDataModule(L.LightningDataModule):
                  persistent_workers: bool = True, augment: bool = True, brightness: float = 0.3,
                  contrast: float = 0.3, saturation: float = 0.3, hue: float = 0.05, noise_std: float = 0.03,
                  max_blur_sigma: float = 1.5, use_masks_visib: bool = False, max_instances: int = 16,
-                 min_visib_fract: float = 0.1, seed: int = 0, fragment_cache_dir: str | None = None):
+                 min_visib_fract: float = 0.1, seed: int = 0, fragment_cache_dir: str | None = None,
+                 predict_source: str | None = None, predict_camera: str | None = None,
+                 predict_targets: dict[int, int] | None = None):
         super().__init__()
         if num_fragments < 1:
             raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments}")
@@ -70,6 +75,8 @@ class EposDataModule(L.LightningDataModule):
         self.use_masks_visib, self.max_instances = use_masks_visib, max_instances
         self.min_visib_fract, self.seed = min_visib_fract, seed
         self.fragment_cache_dir = fragment_cache_dir
+        self.predict_source, self.predict_camera = predict_source, predict_camera
+        self.predict_targets = predict_targets
         self.augmentation = PhotometricAugmentation(brightness, contrast, saturation, hue,
                                                     (0.1, max(max_blur_sigma, 0.1)), 0.5, noise_std, 0.5) \
             if augment else None
@@ -161,12 +168,24 @@ class EposDataModule(L.LightningDataModule):
         return [] if self.val_set is None else self._loader(self.val_set, shuffle=False)
 
     def predict_dataloader(self) -> DataLoader:
-        """The validation images (``val_source``/``val_split``), in order: what ``epos predict`` estimates poses of."""
-        if self.val_set is None:
-            self.setup("validate")
-        if self.val_set is None:
-            raise ValueError("data.val_source: prediction needs a source of images (a BOP dataset folder)")
-        return self._loader(self.val_set, shuffle=False)
+        """The images ``epos predict`` estimates poses of, in order (see ``predict_source``)."""
+        source = self.predict_source or self.val_source
+        if source is None or source == "synthetic":
+            raise ValueError("data.predict_source: give a BOP dataset folder or a folder of images")
+        if self.predict_camera is not None:
+            if not self.predict_targets:
+                raise ValueError("data.predict_targets: an image folder needs the objects to look for, "
+                                 "e.g. {1: 1, 5: 2} (obj_id: instances)")
+            index = {o: i for i, o in enumerate(self.obj_ids)}
+            unknown = sorted(set(self.predict_targets) - set(index))
+            if unknown:
+                raise ValueError(f"data.predict_targets: unknown obj_ids {unknown} (known: {self.obj_ids})")
+            ds = ImageFolder(source, self.predict_camera, self.num_objects,
+                             {index[o]: c for o, c in self.predict_targets.items()}, self.image_width,
+                             self.image_height, self.max_instances)
+        else:
+            ds = self._dataset(source, self.val_split, 0, self.seed)
+        return self._loader(ds, shuffle=False)
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         trainer = getattr(self, "trainer", None)

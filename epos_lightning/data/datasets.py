@@ -10,6 +10,9 @@ size with K adjusted. Both return the same sample dict (batch-first after collat
     frag_coords (h, w, 3) float32; gt_obj (I,) int64 (-1 = padding); gt_R (I, 3, 3); gt_t (I, 3) mm
     gt_valid (I,) bool; gt_visib (I,) float32; scene_id, im_id int64
     depth_mm (H, W) float32 test depth (0 = missing) and has_depth bool, for VSD in pose validation
+    target_counts (m,) int64: instances to look for per object (BOP19: GT instances with visib_fract >= 0.1)
+
+``ImageFolder`` serves images without GT (a folder plus a camera file) with user-given targets, for prediction.
 
 with h = H // stride, w = W // stride and I = ``max_instances``. The renderer lives in the dataset but opens its
 GL context lazily in whichever process (DataLoader worker) renders first.
@@ -22,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
+from epos_lightning.bop import io
 from epos_lightning.bop.dataset import BopDataset
 from epos_lightning.data.synthesize import render_scene
 from epos_lightning.objects.fragments import Fragments
@@ -68,6 +72,10 @@ class _GTDataset(Dataset):
             gt_t[k] = torch.as_tensor(np.asarray(inst.t_m2c, dtype=np.float32))
         gt_visib = torch.zeros(I)
         gt_visib[:n] = gt.visib_fract
+        counts = torch.zeros(len(self.models), dtype=torch.int64)
+        for k, inst in enumerate(instances):
+            if gt.visib_fract[k] >= 0.1:
+                counts[inst.obj_index] += 1
         return {
             "image": torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(2, 0, 1).float().div_(255.0),
             "K": torch.as_tensor(K, dtype=torch.float32),
@@ -76,7 +84,7 @@ class _GTDataset(Dataset):
             "scene_id": torch.tensor(scene_id), "im_id": torch.tensor(im_id),
             "depth_mm": torch.zeros(self.height, self.width) if depth_mm is None else torch.from_numpy(
                 np.array(depth_mm, dtype=np.float32)),
-            "has_depth": torch.tensor(depth_mm is not None),
+            "has_depth": torch.tensor(depth_mm is not None), "target_counts": counts,
         }
 
 
@@ -116,6 +124,71 @@ class SyntheticScenes(_GTDataset):
         return self._sample(scene.rgb, self.K, scene.instances, im_id=index, depth_mm=scene.depth_mm)
 
 
+def resize_image_and_K(rgb: np.ndarray, K: np.ndarray, width: int, height: int, where: str
+                       ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Resize an (h, w, 3) uint8 image to ``width`` x ``height`` (same aspect ratio) and adjust K under the
+    pixel-centre rule (u' + 0.5 = s (u + 0.5)); returns the image, K and the scale."""
+    h0, w0 = rgb.shape[:2]
+    if (w0, h0) == (width, height):
+        return rgb, K, 1.0
+    s = height / h0
+    if round(w0 * s) != width:
+        raise ValueError(f"{where}: image {w0}x{h0} cannot be resized to {width}x{height} without changing its "
+                         f"aspect ratio")
+    img = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float()
+    img = F.interpolate(img, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
+    K = np.array(K, dtype=np.float64)
+    K[:2, :2] *= s
+    K[:2, 2] = (K[:2, 2] + 0.5) * s - 0.5
+    return img[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy(), K, s
+
+
+class ImageFolder(Dataset):
+    """Images of a folder (png/jpg, sorted by name) with one camera file, for prediction without GT.
+
+    Args:
+        folder: the images; camera: JSON with fx, fy, cx, cy, width, height (the BOP ``camera.json`` layout).
+        num_objects: m; targets: {object index: instances to look for in every image}.
+        width, height: network input size (images are resized to it, K adjusted).
+    """
+
+    def __init__(self, folder: str, camera: str, num_objects: int, targets: dict[int, int], width: int = 640,
+                 height: int = 480, max_instances: int = 16):
+        from pathlib import Path
+
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise FileNotFoundError(f"{self.folder}: image folder not found")
+        self.files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+        if not self.files:
+            raise ValueError(f"{self.folder}: no .png or .jpg images")
+        self.camera = io.read_camera(camera)
+        self.width, self.height, self.max_instances = width, height, max_instances
+        self.counts = torch.zeros(num_objects, dtype=torch.int64)
+        for k, c in targets.items():
+            if not 0 <= k < num_objects:
+                raise ValueError(f"targets: object index {k} is not in 0..{num_objects - 1}")
+            self.counts[k] = int(c)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        path = self.files[index]
+        rgb = io.read_image(path)
+        cam = self.camera
+        if rgb.shape[:2] != (cam["height"], cam["width"]):
+            raise ValueError(f"{path}: image is {rgb.shape[1]}x{rgb.shape[0]} but the camera file says "
+                             f"{cam['width']}x{cam['height']}")
+        rgb, K, _ = resize_image_and_K(rgb, cam["K"], self.width, self.height, str(path))
+        I = self.max_instances
+        return {"image": torch.from_numpy(np.array(rgb)).permute(2, 0, 1).float().div_(255.0),
+                "K": torch.as_tensor(K, dtype=torch.float32), "gt_obj": torch.full((I,), -1, dtype=torch.int64),
+                "gt_R": torch.eye(3).repeat(I, 1, 1), "gt_t": torch.zeros(I, 3),
+                "gt_valid": torch.zeros(I, dtype=torch.bool), "gt_visib": torch.zeros(I),
+                "scene_id": torch.tensor(0), "im_id": torch.tensor(index), "target_counts": self.counts.clone()}
+
+
 class BopScenes(_GTDataset):
     """Images and GT of a BOP split, GT maps rendered on the fly.
 
@@ -146,18 +219,8 @@ class BopScenes(_GTDataset):
         instances = [Instance(self.index_of[gts[k]["obj_id"]], gts[k]["cam_R_m2c"], gts[k]["cam_t_m2c"])
                      for k in keep]
         visib = None if infos is None else [infos[k]["visib_fract"] for k in keep]
-        h0, w0 = rgb.shape[:2]
-        if (w0, h0) != (self.width, self.height):
-            s = self.height / h0
-            if round(w0 * s) != self.width:
-                raise ValueError(f"{self.bop.image_path(key)}: image {w0}x{h0} cannot be resized to "
-                                 f"{self.width}x{self.height} without changing its aspect ratio")
-            img = torch.from_numpy(np.array(rgb)).permute(2, 0, 1)[None].float()
-            img = F.interpolate(img, size=(self.height, self.width), mode="bilinear", antialias=True,
-                                align_corners=False)
-            rgb = img[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
-            K[:2, :2] *= s
-            K[:2, 2] = (K[:2, 2] + 0.5) * s - 0.5  # pixel centres: u' + 0.5 = s (u + 0.5)
+        rgb, K, scale = resize_image_and_K(rgb, K, self.width, self.height, str(self.bop.image_path(key)))
+        if scale != 1.0:
             if masks is not None:
                 masks = [F.interpolate(torch.from_numpy(m)[None, None].float(), size=(self.height, self.width),
                                        mode="nearest")[0, 0].bool().numpy() for m in masks]

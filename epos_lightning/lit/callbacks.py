@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from lightning.pytorch import Callback
 from lightning.pytorch.callbacks import BasePredictionWriter
@@ -46,14 +47,16 @@ class BopResultsWriter(BasePredictionWriter):
         out_dir: output folder.
         method: method name (no ``_`` or ``-``); dataset, split: the BOP dataset name and split for the file name.
         overlays: how many images get an overlay panel in ``<name>_overlays.png`` (0: none).
+        per_image_json: also write ``poses/<scene>_<im>.json`` per image: obj_id, score, R (3x3), t (mm).
     """
 
     def __init__(self, out_dir: str = "outputs/predict", method: str = "eposlightning", dataset: str = "dataset",
-                 split: str = "test", overlays: int = 16):
+                 split: str = "test", overlays: int = 16, per_image_json: bool = True):
         super().__init__(write_interval="batch")
         self.out_dir = Path(out_dir)
         self.filename = result_filename(method, dataset, split)
         self.overlays = overlays
+        self.per_image_json = per_image_json
         self.estimates: list[PoseEstimate] = []
         self.panels: list = []
         self._renderer = None
@@ -87,6 +90,9 @@ class BopResultsWriter(BasePredictionWriter):
             self.panels.append(draw_pose_overlay(batch["image"][b], batch["K"][b].double().cpu().numpy(),
                                                  self._renderer, ests, gts))
 
+    def _time(self, scene_id: int, im_id: int) -> float:
+        return next(e.time for e in self.estimates if (e.scene_id, e.im_id) == (scene_id, im_id))
+
     def on_predict_end(self, trainer, pl_module) -> None:
         from epos_lightning.bop.io import write_image
         from epos_lightning.vis import overlay_grid
@@ -98,4 +104,11 @@ class BopResultsWriter(BasePredictionWriter):
         if self.panels:
             write_image(self.out_dir / (path.stem + "_overlays.png"), overlay_grid(self.panels))
         images = {(e.scene_id, e.im_id) for e in self.estimates}
+        if self.per_image_json:
+            for s, i in sorted(images):
+                poses = [{"obj_id": e.obj_id, "score": e.score, "R_m2c": np.asarray(e.R_m2c).tolist(),
+                          "t_m2c_mm": np.asarray(e.t_m2c).tolist()}
+                         for e in self.estimates if (e.scene_id, e.im_id) == (s, i)]
+                write_json_atomic(self.out_dir / "poses" / f"{s:06d}_{i:06d}.json",
+                                  {"scene_id": s, "im_id": i, "time_s": poses and self._time(s, i), "poses": poses})
         print(f"wrote {len(self.estimates)} estimates of {len(images)} images to {path}")

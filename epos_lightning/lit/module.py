@@ -330,15 +330,11 @@ class EposModule(LightningModule):
         self.pose_validation_epoch_end()
 
 
-    def batch_targets(self, batch: dict[str, torch.Tensor]) -> list[list[tuple[int, int]]]:
-        """BOP19 localisation targets of a batch: per image, (object index, count of GT instances with
-        visib_fract >= 0.1)."""
-        targets = []
-        for b in range(batch["image"].shape[0]):
-            ok = batch["gt_valid"][b] & (batch["gt_visib"][b] >= 0.1)
-            objs = batch["gt_obj"][b][ok].tolist()
-            targets.append([(k, objs.count(k)) for k in sorted(set(objs))])
-        return targets
+    @staticmethod
+    def batch_targets(batch: dict[str, torch.Tensor]) -> list[list[tuple[int, int]]]:
+        """Localisation targets of a batch: per image, (object index, instance count) from ``target_counts``
+        (BOP19: GT instances with visib_fract >= 0.1; for image folders: the user's list)."""
+        return [[(k, int(c)) for k, c in enumerate(counts.tolist()) if c > 0] for counts in batch["target_counts"]]
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int):
         """Poses of the batch's targets (``PoseEstimates``); with a bare image tensor, the network output."""
