@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from epos_lightning.data.scenes import random_rotation
 from epos_lightning.fitting import fit_poses
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,14 +56,6 @@ def load_npz(path: Path) -> ProblemSet:
     return ps
 
 
-def _rand_rot(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
 
 def generate_problems(base: ProblemSet, n: int, seed: int, width: int = 640, height: int = 480) -> ProblemSet:
     """Fresh problems on the public set's objects: random poses, 1-3 instances, stride-2 pixels of the projected
@@ -82,7 +75,7 @@ def generate_problems(base: ProblemSet, n: int, seed: int, width: int = 640, hei
         Rs, ts, uv, xyz, pix = [], [], [], [], []
         used = set()
         for _ in range(ninst):
-            R = _rand_rot(rng)
+            R = random_rotation(rng)
             t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(450, 1100)])
             Rs.append(R)
             ts.append(t)

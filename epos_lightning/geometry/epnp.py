@@ -14,8 +14,7 @@ from typing import NamedTuple
 
 import torch
 
-from epos_lightning.geometry.lm import reprojection_errors
-from epos_lightning.utils import check_shape
+from epos_lightning.geometry.lm import check_correspondences, reprojection_errors
 
 _PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 
@@ -66,15 +65,7 @@ def solve_epnp(points_2d: torch.Tensor, points_3d: torch.Tensor, K: torch.Tensor
         - points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3), weights: (*, N)
         - output: R_m2c (*, 3, 3), t_m2c (*, 3), valid (*)
     """
-    check_shape(points_2d, "points_2d", "* N 2")
-    check_shape(points_3d, "points_3d", "* N 3")
-    check_shape(K, "K", "* 3 3")
-    if points_2d.shape[:-1] != points_3d.shape[:-1]:
-        raise ValueError(f"points_2d and points_3d: expected matching (*, N), got {tuple(points_2d.shape)} and "
-                         f"{tuple(points_3d.shape)}")
-    if weights is None:
-        weights = torch.ones(points_2d.shape[:-1], dtype=points_2d.dtype, device=points_2d.device)
-    check_shape(weights, "weights", "* N")
+    weights = check_correspondences(points_2d, points_3d, K, weights)
     dtype, device = points_3d.dtype, points_3d.device
     finite = torch.isfinite(points_2d).all(-1) & torch.isfinite(points_3d).all(-1) & torch.isfinite(weights)
     w = torch.where(finite, weights.clamp_min(0), torch.zeros_like(weights))

@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+
 from epos_lightning.utils import check_shape
 
 
@@ -28,6 +29,25 @@ class RefinedPose(NamedTuple):
     R_m2c: torch.Tensor
     t_m2c: torch.Tensor
     cost: torch.Tensor
+
+
+def check_correspondences(points_2d: torch.Tensor, points_3d: torch.Tensor, K: torch.Tensor,
+                          weights: torch.Tensor | None) -> torch.Tensor:
+    """Check the shapes of batched 2D-3D correspondences; returns the weights (all ones when None).
+
+    Shape:
+        - points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3), weights: (*, N) or None
+    """
+    check_shape(points_2d, "points_2d", "* N 2")
+    check_shape(points_3d, "points_3d", "* N 3")
+    check_shape(K, "K", "* 3 3")
+    if points_2d.shape[:-1] != points_3d.shape[:-1]:
+        raise ValueError(f"points_2d and points_3d: expected matching (*, N), got {tuple(points_2d.shape)} and "
+                         f"{tuple(points_3d.shape)}")
+    if weights is None:
+        weights = torch.ones(points_2d.shape[:-1], dtype=points_2d.dtype, device=points_2d.device)
+    check_shape(weights, "weights", "* N")
+    return weights
 
 
 def rodrigues(w: torch.Tensor) -> torch.Tensor:
@@ -95,15 +115,7 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
     """
     check_shape(R_m2c, "R_m2c", "* 3 3")
     check_shape(t_m2c, "t_m2c", "* 3")
-    check_shape(points_2d, "points_2d", "* N 2")
-    check_shape(points_3d, "points_3d", "* N 3")
-    check_shape(K, "K", "* 3 3")
-    if points_2d.shape[:-1] != points_3d.shape[:-1]:
-        raise ValueError(f"points_2d and points_3d: expected matching (*, N), got {tuple(points_2d.shape)} and "
-                         f"{tuple(points_3d.shape)}")
-    if weights is None:
-        weights = torch.ones(points_2d.shape[:-1], dtype=points_2d.dtype, device=points_2d.device)
-    check_shape(weights, "weights", "* N")
+    weights = check_correspondences(points_2d, points_3d, K, weights)
     dtype = R_m2c.dtype
     R, t = R_m2c.clone(), t_m2c.clone()
     w0 = torch.where(torch.isfinite(weights), weights, torch.zeros_like(weights)).clamp_min(0)

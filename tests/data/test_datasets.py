@@ -3,7 +3,6 @@ resize rule (stride 4 on the half-size image equals stride 8 on the original), L
 
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 import torch
 

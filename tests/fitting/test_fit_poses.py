@@ -59,7 +59,6 @@ def _batch(problems, dtype, device, pad_to=None):
 def test_quality_hand_made_case():
     # One problem, identity pose at 1 m: pixel 0 has an exact and a 3 px-off alternative (max -> 1.0), pixel 1
     # a 3 px error (1 - 9/36 = 0.75), pixel 2 only a 7 px error (0), pixel 3 an invalid correspondence.
-    K = torch.tensor(K_VGA).unsqueeze(0)
     X = torch.zeros(1, 6, 3, dtype=torch.float64)
     X[0, :, 2] = 0.0
     u = torch.tensor([[[320.0, 240.0], [323.0, 240.0], [320.0, 243.0], [327.0, 240.0], [320.0, 240.0],
