@@ -303,7 +303,7 @@ def main():
     ap.add_argument("--fresh", type=int, default=100, help="number of freshly generated problems (0: none)")
     ap.add_argument("--fresh-seed", type=int, default=123)
     ap.add_argument("--methods", default="ours,poselib,cv_p3p,cv_usac")
-    ap.add_argument("--ours-variants", default="lsq",
+    ap.add_argument("--ours-variants", default="none,lsq",
                     help="comma list of LO[/SAMPLER] for ours, e.g. lsq,none,graph,lsq/prosac")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = ap.parse_args()
