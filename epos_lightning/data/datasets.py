@@ -10,7 +10,8 @@ size with K adjusted. Both return the same sample dict (batch-first after collat
     frag_coords (h, w, 3) float32; gt_obj (I,) int64 (-1 = padding); gt_R (I, 3, 3); gt_t (I, 3) mm
     gt_valid (I,) bool; gt_visib (I,) float32; scene_id, im_id int64
     depth_mm (H, W) float32 test depth (0 = missing) and has_depth bool, for VSD in pose validation
-    target_counts (m,) int64: instances to look for per object (BOP19: GT instances with visib_fract >= 0.1)
+    target_counts (m,) int64: instances to look for per object (BOP: the dataset's test_targets_bop19.json when
+        present, else the GT instances with visib_fract >= 0.1, the rule that file follows)
 
 ``ImageFolder`` serves images without GT (a folder plus a camera file) with user-given targets, for prediction.
 
@@ -56,7 +57,8 @@ class _GTDataset(Dataset):
         self.renderer = Renderer([m.mesh for m in models])
 
     def _sample(self, rgb: np.ndarray, K: np.ndarray, instances: list[Instance], visib_fract=None, masks=None,
-                scene_id: int = -1, im_id: int = -1, depth_mm: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+                scene_id: int = -1, im_id: int = -1, depth_mm: np.ndarray | None = None,
+                target_counts: dict[int, int] | None = None) -> dict[str, torch.Tensor]:
         if len(instances) > self.max_instances:
             raise ValueError(f"max_instances: image (scene {scene_id}, im {im_id}) has {len(instances)} instances, "
                              f"more than max_instances={self.max_instances}")
@@ -73,9 +75,13 @@ class _GTDataset(Dataset):
         gt_visib = torch.zeros(I)
         gt_visib[:n] = gt.visib_fract
         counts = torch.zeros(len(self.models), dtype=torch.int64)
-        for k, inst in enumerate(instances):
-            if gt.visib_fract[k] >= 0.1:
-                counts[inst.obj_index] += 1
+        if target_counts is not None:
+            for k, c in target_counts.items():
+                counts[k] = c
+        else:
+            for k, inst in enumerate(instances):
+                if gt.visib_fract[k] >= 0.1:
+                    counts[inst.obj_index] += 1
         return {
             "image": torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(2, 0, 1).float().div_(255.0),
             "K": torch.as_tensor(K, dtype=torch.float32),
@@ -205,6 +211,14 @@ class BopScenes(_GTDataset):
         self.keys = list(image_keys) if image_keys is not None else self.bop.image_keys
         self.index_of = {m.obj_id: i for i, m in enumerate(models)}
         self.use_masks_visib = use_masks_visib
+        # The dataset's own BOP19 targets, when it has them, decide what to look for in each image.
+        self.targets: dict[tuple[int, int], dict[int, int]] | None = None
+        if self.bop.targets is not None:
+            self.targets = {}
+            for t in self.bop.targets:
+                if t["obj_id"] in self.index_of:
+                    per_image = self.targets.setdefault((t["scene_id"], t["im_id"]), {})
+                    per_image[self.index_of[t["obj_id"]]] = t["inst_count"]
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -229,4 +243,5 @@ class BopScenes(_GTDataset):
                                       mode="nearest")[0, 0].numpy()
         if masks is not None:
             masks = [masks[k] for k in keep]
-        return self._sample(rgb, K, instances, visib, masks, key.scene_id, key.im_id, depth)
+        targets = None if self.targets is None else self.targets.get((key.scene_id, key.im_id), {})
+        return self._sample(rgb, K, instances, visib, masks, key.scene_id, key.im_id, depth, targets)

@@ -126,3 +126,18 @@ def test_spawned_workers_after_the_parent_rendered(tmp_path):
     dm.train_set[0]  # a GL context now exists in this process
     batches = list(dm.train_dataloader())
     assert len(batches) == 4 and all(b["image"].shape == (2, 3, 120, 160) for b in batches)
+
+
+def test_bop_targets_come_from_the_targets_file(lmo_dev):
+    from epos_lightning.bop import BopDataset
+
+    bop = BopDataset(lmo_dev, "test")
+    models = bop.load_models()
+    frags = [furthest_point_fragments(m.vertices, 4) for m in models]
+    ds = BopScenes(str(lmo_dev), models, frags, width=320, height=240, stride=4)
+    s = ds[0]
+    key = ds.keys[0]
+    expected = {t["obj_id"]: t["inst_count"] for t in bop.targets
+                if (t["scene_id"], t["im_id"]) == (key.scene_id, key.im_id)}
+    got = {models[k].obj_id: int(c) for k, c in enumerate(s["target_counts"].tolist()) if c > 0}
+    assert got == expected and expected
