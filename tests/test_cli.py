@@ -48,6 +48,9 @@ def test_fit_logs_checkpoints_and_resumes(tmp_path):
     assert last.is_file() and (log_dir / "config.yaml").is_file()
     resumed = run_cli(["fit", *tiny(tmp_path, "--trainer.max_steps", "3"), "--ckpt_path", str(last)])
     assert resumed.trainer.global_step == 3
+    for sub in ("validate", "test"):
+        done = run_cli([sub, *tiny(tmp_path), "--ckpt_path", str(last)])
+        assert f"{'val' if sub == 'validate' else 'test'}/loss" in done.trainer.callback_metrics
 
 
 def test_bad_settings_name_the_setting(tmp_path, capsys):

@@ -145,7 +145,7 @@ class EposDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if stage in (None, "fit") and self.train_set is None:
             self.train_set = self._dataset(self.train_source, self.train_split, self.train_samples, self.seed)
-        if stage in (None, "fit", "validate") and self.val_set is None and self.val_source is not None:
+        if stage in (None, "fit", "validate", "test") and self.val_set is None and self.val_source is not None:
             # A different seed stream keeps synthetic validation scenes apart from training scenes.
             self.val_set = self._dataset(self.val_source, self.val_split, self.val_samples, self.seed + 10_000)
 
@@ -166,6 +166,10 @@ class EposDataModule(L.LightningDataModule):
         if self.val_set is None:
             self.setup("validate")
         return [] if self.val_set is None else self._loader(self.val_set, shuffle=False)
+
+    def test_dataloader(self) -> DataLoader | list:
+        """``epos test`` evaluates on the validation source."""
+        return self.val_dataloader()
 
     def predict_dataloader(self) -> DataLoader:
         """The images ``epos predict`` estimates poses of, in order (see ``predict_source``)."""

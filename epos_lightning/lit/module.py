@@ -244,7 +244,7 @@ class EposModule(LightningModule):
             self._evaluator = Bop19Evaluator(models, im_width=int(batch["image"].shape[-1]), error_types=errors)
         return self._evaluator
 
-    def pose_validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def pose_validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int, stage: str = "val") -> None:
         """Full inference (correspondences + fitting) on up to ``pose_val_images`` validation images per epoch;
         BOP19 errors are accumulated as per-image records for :meth:`pose_validation_epoch_end`."""
         hp = self.hparams
@@ -287,9 +287,9 @@ class EposModule(LightningModule):
         self._pose_times.append([est.times.network / take, est.times.correspondences / take,
                                  est.times.fitting / take, take])
         if panels:
-            self.logger.experiment.add_images("val/poses", torch.stack(panels), self.global_step)
+            self.logger.experiment.add_images(f"{stage}/poses", torch.stack(panels), self.global_step)
 
-    def pose_validation_epoch_end(self) -> None:
+    def pose_validation_epoch_end(self, stage: str = "val") -> None:
         """Gather the records of all ranks, score them by the BOP19 procedure and log the average recalls."""
         if not self.hparams.pose_validation or self.trainer.sanity_checking:
             return
@@ -302,15 +302,29 @@ class EposModule(LightningModule):
             for name in ("ar", "ar_vsd", "ar_mssd", "ar_mspd"):
                 value = getattr(scores, name)
                 if value is not None:
-                    self.log(f"val/{name}", float(value), rank_zero_only=True)
+                    self.log(f"{stage}/{name}", float(value), rank_zero_only=True)
             if self._pose_times:
                 t = torch.tensor(self._pose_times, dtype=torch.float64)
                 w = t[:, 3] / t[:, 3].sum()
-                for i, stage in enumerate(("network", "correspondences", "fitting")):
-                    self.log(f"val/seconds_per_image_{stage}", float((t[:, i] * w).sum()), rank_zero_only=True)
+                for i, part in enumerate(("network", "correspondences", "fitting")):
+                    self.log(f"{stage}/seconds_per_image_{part}", float((t[:, i] * w).sum()), rank_zero_only=True)
         self._pose_records, self._pose_images, self._pose_times = [], 0, []
 
     def on_validation_epoch_end(self) -> None:
+        self._evaluation_epoch_end("val")
+
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        """``epos test``: the validation metrics (pixel-level, and pose-level when enabled) under ``test/``."""
+        self._shared_step(batch, "test")
+        self.pose_validation_step(batch, batch_idx, stage="test")
+
+    def on_test_epoch_start(self) -> None:
+        self._val_stats = None
+
+    def on_test_epoch_end(self) -> None:
+        self._evaluation_epoch_end("test")
+
+    def _evaluation_epoch_end(self, stage: str) -> None:
         """Log the epoch's pixel metrics from counts summed over batches and ranks, then the pose-level ones."""
         m = self.hparams.num_objects
         stats = self._val_stats
@@ -321,13 +335,13 @@ class EposModule(LightningModule):
         present = union > 0
         # The values are equal on every rank already; sync_dist only keeps Lightning from warning about them.
         if bool(present.any()):
-            self.log("val/obj_iou", (inter[present] / union[present]).mean().float(), sync_dist=True)
+            self.log(f"{stage}/obj_iou", (inter[present] / union[present]).mean().float(), sync_dist=True)
         if fg > 0:
             unit = "coord_err_norm" if bool(torch.isnan(self.fragment_sizes_mm).any()) else "coord_err_mm"
-            self.log("val/frag_acc", (correct / fg).float(), sync_dist=True)
-            self.log(f"val/{unit}", (err_sum / fg).float(), sync_dist=True)
+            self.log(f"{stage}/frag_acc", (correct / fg).float(), sync_dist=True)
+            self.log(f"{stage}/{unit}", (err_sum / fg).float(), sync_dist=True)
         self._val_stats = None
-        self.pose_validation_epoch_end()
+        self.pose_validation_epoch_end(stage)
 
 
     @staticmethod
