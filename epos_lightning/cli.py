@@ -7,6 +7,7 @@ bars and learning-rate monitoring come from the config files in ``configs/``.
     epos fit -c configs/demo.yaml
     epos fit -c configs/demo.yaml --ckpt_path outputs/demo/lightning/version_0/checkpoints/last.ckpt
     epos fit -c configs/lmo.yaml --data.train_source /data/bop/lmo --trainer.devices 4 --trainer.strategy ddp
+    epos doctor     # checks the rendering set-up
 """
 
 from __future__ import annotations
@@ -39,7 +40,14 @@ def run_cli(args: list[str] | None = None, run: bool = True) -> EposCLI:
 
 
 def main(args: list[str] | None = None) -> None:
-    """Entry point of the ``epos`` console script."""
+    """Entry point of the ``epos`` console script: ``epos doctor`` or the LightningCLI subcommands."""
+    import sys
+
+    argv = sys.argv[1:] if args is None else args
+    if argv[:1] == ["doctor"]:
+        from epos_lightning.doctor import run_doctor
+
+        sys.exit(run_doctor())
     run_cli(args)
 
 
