@@ -90,9 +90,6 @@ class BopResultsWriter(BasePredictionWriter):
             self.panels.append(draw_pose_overlay(batch["image"][b], batch["K"][b].double().cpu().numpy(),
                                                  self._renderer, ests, gts))
 
-    def _time(self, scene_id: int, im_id: int) -> float:
-        return next(e.time for e in self.estimates if (e.scene_id, e.im_id) == (scene_id, im_id))
-
     def on_predict_end(self, trainer, pl_module) -> None:
         from epos_lightning.bop.io import write_image
         from epos_lightning.vis import overlay_grid
@@ -103,12 +100,13 @@ class BopResultsWriter(BasePredictionWriter):
             write_results_csv(path, self.estimates)
         if self.panels:
             write_image(self.out_dir / (path.stem + "_overlays.png"), overlay_grid(self.panels))
-        images = {(e.scene_id, e.im_id) for e in self.estimates}
+        per_image: dict[tuple[int, int], list[PoseEstimate]] = {}
+        for e in self.estimates:
+            per_image.setdefault((e.scene_id, e.im_id), []).append(e)
         if self.per_image_json:
-            for s, i in sorted(images):
+            for (s, i), ests in sorted(per_image.items()):
                 poses = [{"obj_id": e.obj_id, "score": e.score, "R_m2c": np.asarray(e.R_m2c).tolist(),
-                          "t_m2c_mm": np.asarray(e.t_m2c).tolist()}
-                         for e in self.estimates if (e.scene_id, e.im_id) == (s, i)]
+                          "t_m2c_mm": np.asarray(e.t_m2c).tolist()} for e in ests]
                 write_json_atomic(self.out_dir / "poses" / f"{s:06d}_{i:06d}.json",
-                                  {"scene_id": s, "im_id": i, "time_s": poses and self._time(s, i), "poses": poses})
-        print(f"wrote {len(self.estimates)} estimates of {len(images)} images to {path}")
+                                  {"scene_id": s, "im_id": i, "time_s": ests[0].time, "poses": poses})
+        print(f"wrote {len(self.estimates)} estimates of {len(per_image)} images to {path}")
