@@ -42,6 +42,19 @@ def default_intrinsics(width: int, height: int, focal_px: float | None = None) -
     return np.array([[f, 0.0, width / 2.0 - 0.5], [0.0, f, height / 2.0 - 0.5], [0.0, 0.0, 1.0]])
 
 
+def _pose_tensors(instances: list[Instance], max_instances: int) -> dict[str, torch.Tensor]:
+    """GT poses of a sample padded to ``max_instances``: gt_obj (-1 = padding), gt_R, gt_t, gt_valid."""
+    I = max_instances
+    gt_obj = torch.full((I,), -1, dtype=torch.int64)
+    gt_R = torch.eye(3).repeat(I, 1, 1)
+    gt_t = torch.zeros(I, 3)
+    for k, inst in enumerate(instances):
+        gt_obj[k] = inst.obj_index
+        gt_R[k] = torch.as_tensor(np.asarray(inst.R_m2c, dtype=np.float32))
+        gt_t[k] = torch.as_tensor(np.asarray(inst.t_m2c, dtype=np.float32))
+    return {"gt_obj": gt_obj, "gt_R": gt_R, "gt_t": gt_t, "gt_valid": gt_obj >= 0}
+
+
 class _GTDataset(Dataset):
     def __init__(self, models: list[ObjectModel], fragments: list[Fragments], width: int, height: int,
                  stride: int, max_instances: int, min_visib_fract: float):
@@ -65,13 +78,6 @@ class _GTDataset(Dataset):
         gt = render_gt_maps(self.renderer, K, instances, self.fragments, self.width, self.height, self.stride,
                             self.min_visib_fract, visib_fract, masks)
         n, I = len(instances), self.max_instances
-        gt_obj = torch.full((I,), -1, dtype=torch.int64)
-        gt_R = torch.eye(3).repeat(I, 1, 1)
-        gt_t = torch.zeros(I, 3)
-        for k, inst in enumerate(instances):
-            gt_obj[k] = inst.obj_index
-            gt_R[k] = torch.as_tensor(np.asarray(inst.R_m2c, dtype=np.float32))
-            gt_t[k] = torch.as_tensor(np.asarray(inst.t_m2c, dtype=np.float32))
         gt_visib = torch.zeros(I)
         gt_visib[:n] = gt.visib_fract
         counts = torch.zeros(len(self.models), dtype=torch.int64)
@@ -86,7 +92,7 @@ class _GTDataset(Dataset):
             "image": torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(2, 0, 1).float().div_(255.0),
             "K": torch.as_tensor(K, dtype=torch.float32),
             "obj_label": gt.obj_label, "frag_label": gt.frag_label, "frag_coords": gt.frag_coords,
-            "gt_obj": gt_obj, "gt_R": gt_R, "gt_t": gt_t, "gt_valid": gt_obj >= 0, "gt_visib": gt_visib,
+            **_pose_tensors(instances, I), "gt_visib": gt_visib,
             "scene_id": torch.tensor(scene_id), "im_id": torch.tensor(im_id),
             "depth_mm": torch.zeros(self.height, self.width) if depth_mm is None else torch.from_numpy(
                 np.array(depth_mm, dtype=np.float32)),
@@ -189,9 +195,7 @@ class ImageFolder(Dataset):
         rgb, K, _ = resize_image_and_K(rgb, cam["K"], self.width, self.height, str(path))
         I = self.max_instances
         return {"image": torch.from_numpy(np.array(rgb)).permute(2, 0, 1).float().div_(255.0),
-                "K": torch.as_tensor(K, dtype=torch.float32), "gt_obj": torch.full((I,), -1, dtype=torch.int64),
-                "gt_R": torch.eye(3).repeat(I, 1, 1), "gt_t": torch.zeros(I, 3),
-                "gt_valid": torch.zeros(I, dtype=torch.bool), "gt_visib": torch.zeros(I),
+                "K": torch.as_tensor(K, dtype=torch.float32), **_pose_tensors([], I), "gt_visib": torch.zeros(I),
                 "scene_id": torch.tensor(0), "im_id": torch.tensor(index), "target_counts": self.counts.clone()}
 
 

@@ -18,6 +18,7 @@ import numpy as np
 from epos_lightning.bop import io
 from epos_lightning.data.scenes import procedural_background, random_lighting, sample_instances
 from epos_lightning.objects.model import ObjectModel, save_models
+from epos_lightning.render.gt_maps import render_alone_on_large_canvas
 from epos_lightning.render.renderer import Instance, Renderer
 
 #: BOP19 targets keep instances at least this visible.
@@ -56,12 +57,9 @@ def _bbox(mask: np.ndarray, dx: int = 0, dy: int = 0) -> list[int]:
 def gt_info_and_masks(renderer: Renderer, K: np.ndarray, width: int, height: int, scene: SceneImage
                       ) -> tuple[list[dict], list[np.ndarray], list[np.ndarray]]:
     """BOP ``scene_gt_info`` records plus full and visible masks of every instance of a rendered scene."""
-    K_big = np.array(K, dtype=np.float64)
-    K_big[0, 2] += width
-    K_big[1, 2] += height
     infos, masks, masks_visib = [], [], []
     for k, inst in enumerate(scene.instances):
-        alone = renderer.render(K_big, [inst], 3 * width, 3 * height).instance >= 0
+        alone = render_alone_on_large_canvas(renderer, K, inst, width, height)
         mask = alone[height:2 * height, width:2 * width]
         visib = scene.instance == k
         n_all = int(alone.sum())

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from epos_lightning.eval.pose_errors import VSD_DELTA_MM, VSD_TAUS, mspd, mssd, vsd_image
-from epos_lightning.objects.model import MAX_SYM_DISC_STEP, ObjectModel, symmetry_transformations
+from epos_lightning.objects.model import MAX_SYM_DISC_STEP, ObjectModel, hull_vertices, symmetry_transformations
 
 #: Error types of BOP19, in the order AR averages them.
 ERROR_TYPES = ("vsd", "mssd", "mspd")
@@ -383,20 +383,6 @@ class _EvalObject:
     sym_t: torch.Tensor  # (S, 3)
 
 
-def _hull_vertices(vertices: np.ndarray) -> np.ndarray:
-    """The vertices on the convex hull (all of them when the hull is degenerate).
-
-    MSSD is a maximum over vertices of ``|A x + b|``, a convex function of x, so its maximum over the vertices is
-    attained on a vertex of their convex hull: evaluating the hull's vertices gives the same MSSD.
-    """
-    from scipy.spatial import ConvexHull, QhullError
-
-    try:
-        return vertices[np.sort(ConvexHull(vertices).vertices)]
-    except (QhullError, ValueError):
-        return vertices
-
-
 def _as_array(x, dtype=np.float64) -> np.ndarray:
     if isinstance(x, torch.Tensor):
         x = x.detach().cpu().numpy()
@@ -443,7 +429,7 @@ class Bop19Evaluator:
             self.objects[m.obj_id] = _EvalObject(
                 index=i, diameter=float(m.diameter),
                 points=torch.as_tensor(m.vertices, dtype=dtype, device=self.device),
-                hull_points=torch.as_tensor(_hull_vertices(m.vertices), dtype=dtype, device=self.device),
+                hull_points=torch.as_tensor(hull_vertices(m.vertices), dtype=dtype, device=self.device),
                 sym_R=torch.as_tensor(sym_R, dtype=dtype, device=self.device),
                 sym_t=torch.as_tensor(sym_t, dtype=dtype, device=self.device))
         self._renderer = None

@@ -65,14 +65,24 @@ def check_mesh_scale(mesh: trimesh.Trimesh, name: str) -> None:
         warnings.warn(f"{name}: the model is {extent:.3g} mm across (over 10 m); check its units", stacklevel=3)
 
 
+def hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """The vertices on the convex hull of a point set (all of them when the hull is degenerate, e.g. flat).
+
+    Maxima of convex functions of a point (pairwise distance, MSSD's ``|A x + b|``) over the vertices are attained
+    on these, so they give the same value from far fewer points.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = np.asarray(vertices, dtype=np.float64)
+    try:
+        return pts[np.sort(ConvexHull(pts).vertices)]
+    except (QhullError, ValueError):
+        return pts
+
+
 def mesh_diameter(vertices: np.ndarray) -> float:
     """Largest distance between two vertices (mm), computed exactly on the convex hull's vertices."""
-    pts = np.asarray(vertices, dtype=np.float64)
-    if len(pts) > 64:
-        try:
-            pts = np.asarray(trimesh.convex.convex_hull(pts).vertices, dtype=np.float64)
-        except Exception:  # degenerate (flat) point sets: fall back to all points
-            pass
+    pts = hull_vertices(vertices) if len(vertices) > 64 else np.asarray(vertices, dtype=np.float64)
     best = 0.0
     for i in range(0, len(pts), 2048):
         d = np.linalg.norm(pts[i:i + 2048, None, :] - pts[None, :, :], axis=-1)

@@ -57,6 +57,16 @@ def _projected_boxes(renderer: Renderer, K: np.ndarray, instances: list[Instance
     return boxes
 
 
+def render_alone_on_large_canvas(renderer: Renderer, K: np.ndarray, inst: Instance, width: int,
+                                 height: int) -> np.ndarray:
+    """(3H, 3W) bool silhouette of one instance rendered alone on a canvas three times the image size, the image
+    in its middle (BOP's ``calc_gt_info``: truncated parts count)."""
+    K_big = np.array(K, dtype=np.float64)
+    K_big[0, 2] += width
+    K_big[1, 2] += height
+    return renderer.render(K_big, [inst], 3 * width, 3 * height).instance >= 0
+
+
 def visibility_fractions(renderer: Renderer, K: np.ndarray, instances: list[Instance], width: int, height: int,
                          instance_map: np.ndarray) -> np.ndarray:
     """BOP-style visibility of each instance: visible pixels in ``instance_map`` (the joint render at this K and
@@ -67,9 +77,6 @@ def visibility_fractions(renderer: Renderer, K: np.ndarray, instances: list[Inst
     """
     K = np.asarray(K, dtype=np.float64)
     boxes = _projected_boxes(renderer, K, instances)
-    K_big = K.copy()
-    K_big[0, 2] += width
-    K_big[1, 2] += height
     visible = np.bincount(instance_map[instance_map >= 0].ravel(), minlength=len(instances))
     fr = np.zeros(len(instances), dtype=np.float32)
     for k, inst in enumerate(instances):
@@ -81,8 +88,7 @@ def visibility_fractions(renderer: Renderer, K: np.ndarray, instances: list[Inst
         if inside and not overlaps:
             fr[k] = 1.0 if visible[k] > 0 else 0.0
             continue
-        alone = renderer.render(K_big, [inst], 3 * width, 3 * height).instance
-        n_all = int((alone >= 0).sum())
+        n_all = int(render_alone_on_large_canvas(renderer, K, inst, width, height).sum())
         fr[k] = visible[k] / n_all if n_all > 0 else 0.0
     return fr
 

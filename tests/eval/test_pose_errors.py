@@ -127,7 +127,7 @@ def test_symmetric_poses_give_zero_error(objects, name):
 
 def test_mssd_mspd_match_a_brute_force_oracle(objects):
     """Random poses near and far from the GT, objects with 1, 4 and 630 symmetries (MSPD's pruning, MSSD's hull)."""
-    from epos_lightning.eval.bop19 import _hull_vertices
+    from epos_lightning.objects.model import hull_vertices as _hull_vertices
 
     rng = np.random.default_rng(3)
     for name in ("lbracket", "box", "cylinder"):
@@ -262,7 +262,7 @@ def test_mssd_mspd_on_device_match_cpu(objects, device):
     t_est = t_gt + rng.normal(scale=5.0, size=(4, 3))
     sR, st = _syms(m)
 
-    from epos_lightning.eval.bop19 import _hull_vertices
+    from epos_lightning.objects.model import hull_vertices as _hull_vertices
 
     def run(dev):
         a = [_t(x).to(dev) for x in (R_est, t_est, R_gt, t_gt)]
