@@ -1,11 +1,13 @@
 # The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, MobileNetV3-Large
-# DeepLabv3+, CPU. Finishes in minutes on 2 cores.
+# DeepLabv3+, CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap); one epoch is the
+# whole run (train_samples = max_steps * batch_size), so the progress bar's remaining time is the run's ETA.
 seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 300
-  val_check_interval: 100
+  max_steps: 600
+  max_time: "00:00:20:00"
+  val_check_interval: 200
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   logger:
@@ -16,6 +18,7 @@ trainer:
       default_hp_metric: false
   callbacks:
     - class_path: lightning.pytorch.callbacks.RichProgressBar
+    - class_path: epos_lightning.lit.callbacks.TrainingSpeed
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
@@ -31,7 +34,9 @@ model:
   freeze_bn: false
   optimizer: adam
   lr: 0.001
-  log_images_every_n_steps: 50
+  log_images_every_n_steps: 100
+  pose_validation: true
+  pose_val_images: 8
 data:
   objects: procedural
   num_fragments: 16
@@ -39,7 +44,7 @@ data:
   image_height: 240
   train_source: synthetic
   val_source: synthetic
-  train_samples: 100000
+  train_samples: 2400
   val_samples: 16
   objects_per_image: [2, 5]
   distance_mm: [300.0, 700.0]

@@ -1,103 +1,179 @@
-"""The demo on the embedded default (the procedural objects), CPU only and offline.
+"""The demo on the embedded default (the seven procedural objects), CPU only and offline, end to end.
 
-What it does today, step by step, with timings:
-  1. builds the seven procedural objects (mm, BOP symmetry annotations) and their 64 surface fragments (cached);
-  2. writes a small BOP-format test set rendered from them (outputs/demo/procedural_bop; reused when present);
-  3. renders a batch of synthetic training scenes with GT maps on the fly through EposDataModule, and reads one
-     image of the BOP set back through BopScenes;
-  4. saves a PNG grid per sample: input | object labels | fragment labels | fragment coordinates (RGB = xyz).
+    python scripts/demo.py [--out outputs/demo] [--config configs/demo.yaml] [--retrain] [--rebuild-test-set]
+                           [--reevaluate] [-- extra `epos fit` arguments, e.g. --trainer.max_steps 50]
 
-    python scripts/demo.py [--out outputs/demo] [--force]
+  1. writes a BOP-format test set rendered from the procedural objects (``OUT/procedural_bop``);
+  2. trains ``configs/demo.yaml`` on synthetic scenes rendered on the fly (``epos fit``, progress bar with ETA,
+     TensorBoard logs in ``OUT/lightning``), a fixed number of steps capped by ``trainer.max_time``;
+  3. estimates the poses of the test set's BOP19 targets with the last checkpoint (``epos predict``: BOP19 CSV,
+     one JSON per image, a PNG grid of overlays in ``OUT/results``);
+  4. scores the CSV by the BOP19 protocol (VSD, MSSD, MSPD; AR) and prints the table: overall and per object,
+     training images/s, and seconds per image of the network, the correspondences and the fitting.
+
+Every step reuses what an earlier run left (``OUT/demo_state.json`` records what was done with which settings);
+the flags redo a step and everything after it. The extra arguments after ``--`` go to ``epos fit`` and
+``epos predict`` and are part of the settings a finished training is matched against.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
-import torch.nn.functional as F
 
-from epos_lightning.bop import BopDataset
-from epos_lightning.bop.io import write_image
-from epos_lightning.data.datamodule import EposDataModule
-from epos_lightning.data.datasets import BopScenes
+from epos_lightning.bop import BopDataset, read_results_csv
+from epos_lightning.bop.results import result_filename
+from epos_lightning.cli import run_cli
 from epos_lightning.data.synthesize import write_bop_dataset
-from epos_lightning.lit.panels import colorize_labels
+from epos_lightning.eval import evaluate_bop19
+from epos_lightning.objects.procedural import procedural_objects
+from epos_lightning.utils import read_json, write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+METHOD, DATASET, SPLIT = "eposlightning", "procedural", "test"
+
+# The demo's test set: 20 images of 3 to 5 objects (repeats allowed), mutual occlusion, 640x480, Kinect-like K.
+TEST_SET = dict(num_scenes=4, images_per_scene=5, instances_per_image=(3, 5), width=640, height=480,
+                distance_mm=(350.0, 750.0), seed=20261212)
 
 
-def panel(sample: dict, num_objects: int, num_fragments: int) -> np.ndarray:
-    """input | object labels | fragment labels | fragment coordinates, side by side, at input resolution."""
-    img = sample["image"]
-    H, W = img.shape[-2:]
-
-    def up(x):
-        return F.interpolate(x[None].float(), size=(H, W), mode="nearest")[0]
-
-    fg = (sample["obj_label"] > 0)[None]
-    obj = up(colorize_labels(sample["obj_label"], num_objects + 1))
-    frag_id = torch.where(sample["obj_label"] > 0, sample["frag_label"] + 1, 0)
-    frag = up(colorize_labels(frag_id, num_fragments + 1))
-    coords = up(((sample["frag_coords"].permute(2, 0, 1) + 1) / 2).clamp(0, 1) * fg)
-    grid = torch.cat([img, obj, frag, coords], dim=2)
-    return (grid.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+def settings_digest(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="outputs/demo")
-    p.add_argument("--force", action="store_true", help="rebuild the BOP test set even if it exists")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--samples", type=int, default=4)
-    a = p.parse_args()
-    out = Path(a.out)
-    torch.set_num_threads(2)
-    t0 = time.perf_counter()
-
-    dm = EposDataModule(image_width=a.width, image_height=a.height, num_fragments=64, train_samples=a.samples,
-                        batch_size=a.samples, num_workers=0, objects_per_image=(3, 6), distance_mm=(300, 700),
-                        val_source=None, augment=False)
+def make_test_set(root: Path, force: bool) -> bool:
+    """Write the test set unless one with the same settings exists; returns whether it was (re)written."""
+    stamp = root / "demo_test_set.json"
+    digest = settings_digest(TEST_SET)
+    if not force and stamp.is_file() and read_json(stamp).get("digest") == digest:
+        print(f"[1/4] reusing the BOP test set in {root} (--rebuild-test-set writes it again)")
+        return False
     t = time.perf_counter()
-    models, frags = dm.models, dm.fragments
-    print(f"[1] {len(models)} procedural objects ({', '.join(m.name for m in models)}), {dm.num_fragments} fragments "
-          f"each: {time.perf_counter() - t:.2f} s")
+    write_bop_dataset(root, procedural_objects(), split=SPLIT, **TEST_SET)
+    write_json_atomic(stamp, {"digest": digest, "settings": TEST_SET})
+    ds = BopDataset(root, SPLIT)
+    print(f"[1/4] wrote a BOP test set to {root}: {len(ds.image_keys)} images, {len(ds.targets)} targets, "
+          f"{time.perf_counter() - t:.1f} s")
+    return True
 
+
+def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
+    """``epos fit`` with the demo config (the CLI built with ``run=False``, then ``trainer.fit``); resumes an interrupted run with the same settings."""
+    digest = settings_digest(Path(config).read_text(), extra)
+    done = state.get("train", {})
+    if done.get("digest") == digest and Path(done.get("checkpoint", "")).is_file():
+        print(f"[2/4] reusing the trained model {done['checkpoint']} (--retrain trains again)")
+        return done
+    partial = state.get("partial", {})
+    resume = partial.get("checkpoint") if partial.get("digest") == digest else None
+    resume = resume if resume and Path(resume).is_file() else None
+    args = ["-c", config, "--trainer.logger.init_args.save_dir", str(out), *extra]
+    cli = run_cli(args, run=False)
+    log_dir = Path(cli.trainer.log_dir)
+    last = log_dir / "checkpoints" / "last.ckpt"
+    state["partial"] = {"digest": digest, "checkpoint": str(last)}
+    write_json_atomic(out / "demo_state.json", state)
+    steps, batch = cli.trainer.max_steps, cli.datamodule.batch_size
+    print(f"[2/4] training {cli.model.hparams.backbone} for {steps} steps of {batch} images "
+          f"({cli.datamodule.image_width}x{cli.datamodule.image_height}, {cli.datamodule.num_objects} objects, "
+          f"{cli.datamodule.num_fragments} fragments each)" + (f", resuming {resume}" if resume else ""))
+    print(f"      TensorBoard: tensorboard --logdir {out / 'lightning'}")
+    t = time.perf_counter()
+    cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=resume)
+    speed = next((c for c in cli.trainer.callbacks if type(c).__name__ == "TrainingSpeed"), None)
+    done = {"digest": digest, "checkpoint": str(last), "log_dir": str(log_dir), "steps": cli.trainer.global_step,
+            "seconds": time.perf_counter() - t, "images_per_s": speed.images_per_s if speed else None,
+            "stopped_early": cli.trainer.global_step < steps}
+    if done["stopped_early"]:
+        print(f"      trainer.max_time reached: stopped after {done['steps']} of {steps} steps")
+    state.pop("partial", None)
+    state["train"] = done
+    state.pop("results", None)
+    write_json_atomic(out / "demo_state.json", state)
+    return done
+
+
+def predict_and_score(config: str, out: Path, bop_root: Path, extra: list[str], trained: dict) -> dict:
+    """``epos predict`` on the test set (CSV, per-image JSON, overlays), then BOP19 scores of the CSV."""
+    results = out / "results"
+    args = ["-c", config, *extra, "--trainer.logger=false", f"--trainer.default_root_dir={results}",
+            "--data.val_source", str(bop_root),
+            "--data.val_split", SPLIT, "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
+            f"--trainer.callbacks.out_dir={results}", f"--trainer.callbacks.method={METHOD}",
+            f"--trainer.callbacks.dataset={DATASET}", f"--trainer.callbacks.split={SPLIT}",
+            "--trainer.callbacks.overlays=20"]
+    cli = run_cli(args, run=False)
+    n = len(cli.datamodule.predict_dataloader().dataset)
+    print(f"[3/4] estimating poses on {n} test images with {trained['checkpoint']}")
+    predictions = cli.trainer.predict(cli.model, datamodule=cli.datamodule, ckpt_path=trained["checkpoint"],
+                                      return_predictions=True)
+    per_image = {part: sum(getattr(p.times, part) for p in predictions) / max(n, 1)
+                 for part in ("network", "correspondences", "fitting")}
+    csv = results / result_filename(METHOD, DATASET, SPLIT)
+    dataset = BopDataset(bop_root, SPLIT)
+    t = time.perf_counter()
+    scores = evaluate_bop19(dataset, read_results_csv(csv, known_obj_ids=set(dataset.obj_ids)))
+    print(f"[4/4] BOP19 evaluation of {csv.name}: {time.perf_counter() - t:.1f} s")
+    record = {"checkpoint": trained["checkpoint"], "csv": str(csv), "overlays": str(csv.with_name(csv.stem + "_overlays.png")),
+              "seconds_per_image": per_image, "scores": scores.to_dict(), "table": scores.format_table(
+                  {m.obj_id: m.name + (" (symmetric)" if len(m.symmetry_transformations()[0]) > 1 else "")
+                   for m in procedural_objects()})}
+    write_json_atomic(results / f"{csv.stem}_scores.json", record["scores"])
+    return record
+
+
+def report(state: dict, out: Path) -> str:
+    tr, res = state["train"], state["results"]
+    sp = res["seconds_per_image"]
+    speed = f"{tr['images_per_s']:.2f}" if tr.get("images_per_s") else "n/a"
+    lines = ["", "=" * 78, f"EPOS demo: {tr['steps']} training steps in {tr['seconds'] / 60:.1f} min, "
+             f"{speed} training images/s", "-" * 78, res["table"], "-" * 78,
+             f"seconds per image: network {sp['network']:.3f}, correspondences {sp['correspondences']:.3f}, "
+             f"fitting {sp['fitting']:.3f} (total {sum(sp.values()):.3f})", "-" * 78,
+             f"BOP19 results CSV: {res['csv']}", f"pose overlays:     {res['overlays']}",
+             f"checkpoint:        {tr['checkpoint']}", f"TensorBoard:       tensorboard --logdir {out / 'lightning'}",
+             "=" * 78]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=ROOT / "outputs" / "demo")
+    p.add_argument("--config", default=str(ROOT / "configs" / "demo.yaml"))
+    p.add_argument("--rebuild-test-set", action="store_true", help="write the test set again (then re-score)")
+    p.add_argument("--retrain", action="store_true", help="train again (then predict and score again)")
+    p.add_argument("--reevaluate", action="store_true", help="predict and score again")
+    a = p.parse_args(own)
+    sys.argv[1:] = []  # LightningCLI gets its arguments from us; it warns when the command line has others too
+    out = a.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "demo_state.json"
+    state = read_json(state_path) if state_path.is_file() else {}
+    torch.set_num_threads(max(1, torch.get_num_threads()))
     bop_root = out / "procedural_bop"
-    t = time.perf_counter()
-    if a.force or not (bop_root / "test_targets_bop19.json").is_file():
-        write_bop_dataset(bop_root, models, num_scenes=2, images_per_scene=5, instances_per_image=(3, 6),
-                          width=640, height=480, distance_mm=(400, 900), seed=0)
-        print(f"[2] wrote a BOP test set of 10 images to {bop_root}: {time.perf_counter() - t:.2f} s")
+    if make_test_set(bop_root, a.rebuild_test_set):
+        state.pop("results", None)
+    if a.retrain:
+        state.pop("train", None)
+        state.pop("partial", None)
+    trained = train(a.config, out, extra, state)
+    res = state.get("results")
+    if a.reevaluate or not res or res.get("checkpoint") != trained["checkpoint"] or not Path(res["csv"]).is_file():
+        state["results"] = predict_and_score(a.config, out, bop_root, extra, trained)
+        write_json_atomic(state_path, state)
     else:
-        print(f"[2] reusing the BOP test set in {bop_root} (--force rebuilds it)")
-    ds = BopDataset(bop_root, "test")
-    print(f"    {len(ds.image_keys)} images, {len(ds.targets)} BOP19 targets, objects {ds.obj_ids}")
-
-    t = time.perf_counter()
-    batch = next(iter(dm.train_dataloader()))
-    dt = time.perf_counter() - t
-    print(f"[3] synthetic batch of {a.samples} scenes at {a.width}x{a.height} with GT maps at stride {dm.stride}: "
-          f"{dt:.2f} s ({1e3 * dt / a.samples:.0f} ms per image, renderer start-up included)")
-    bop_scenes = BopScenes(str(bop_root), models, frags, width=a.width, height=a.height)
-    t = time.perf_counter()
-    bop_sample = bop_scenes[0]
-    print(f"    one BOP test image resized to {a.width}x{a.height} with GT maps: {time.perf_counter() - t:.2f} s")
-
-    samples = [{k: v[i] for k, v in batch.items()} for i in range(a.samples)] + [bop_sample]
-    names = [f"synthetic_{i}" for i in range(a.samples)] + ["bop_test_000000"]
-    for s, name in zip(samples, names):
-        path = out / f"gt_maps_{name}.png"
-        write_image(path, panel(s, dm.num_objects, dm.num_fragments))
-        fg = s["obj_label"] > 0
-        pairs = torch.unique(s["obj_label"][fg] * dm.num_fragments + s["frag_label"][fg])
-        print(f"[4] {path}: {int(s['gt_valid'].sum())} instances, {int(fg.sum())} foreground cells, "
-              f"{len(pairs)} distinct (object, fragment) labels")
-    print(f"done in {time.perf_counter() - t0:.1f} s. Panels: input | object labels | fragment labels | "
-          f"fragment coordinates.")
+        print("[3/4] [4/4] reusing the scores of this checkpoint (--reevaluate predicts and scores again)")
+    print(report(state, out))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

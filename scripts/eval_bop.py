@@ -19,31 +19,13 @@ from pathlib import Path
 
 from epos_lightning.bop import BopDataset, read_results_csv
 from epos_lightning.bop.io import read_test_targets
-from epos_lightning.eval import Bop19Scores, average_time_per_image, evaluate_bop19
+from epos_lightning.eval import average_time_per_image, evaluate_bop19
 from epos_lightning.utils import write_json_atomic
 
 
 def scores_path(results: Path) -> Path:
     """``R_scores.json`` beside ``R.csv``."""
     return results.with_name(results.stem + "_scores.json")
-
-
-def _fmt(x: float | None) -> str:
-    return "   n/a" if x is None else f"{100.0 * x:6.2f}"
-
-
-def format_scores(scores: Bop19Scores) -> str:
-    """The scores as text: the averages, then one line per object."""
-    lines = [f"AR      {_fmt(scores.ar)}", f"AR_VSD  {_fmt(scores.ar_vsd)}", f"AR_MSSD {_fmt(scores.ar_mssd)}",
-             f"AR_MSPD {_fmt(scores.ar_mspd)}",
-             f"images {scores.num_images}, targets {scores.num_targets}, estimates {scores.num_estimates} "
-             f"({scores.num_estimates_used} used)", "",
-             f"{'obj_id':>6} {'targets':>7} {'AR_VSD':>7} {'AR_MSSD':>7} {'AR_MSPD':>7} {'AR':>7}"]
-    for o, row in scores.per_object_ar().items():
-        lines.append(f"{o:>6} {scores.per_object_targets[o]:>7} {_fmt(row['ar_vsd']):>7} {_fmt(row['ar_mssd']):>7} "
-                     f"{_fmt(row['ar_mspd']):>7} {_fmt(row['ar']):>7}")
-    lines += [f"note: {n}" for n in scores.notes]
-    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     out["split"] = args.split
     path = scores_path(args.results)
     write_json_atomic(path, out)
-    print(format_scores(scores))
+    print(scores.format_table())
     print(f"scores written to {path}")
     return 0
 

@@ -249,6 +249,25 @@ class Bop19Scores:
             out[o] = row
         return out
 
+    def format_table(self, names: Mapping[int, str] | None = None) -> str:
+        """The scores as text (percent): the averages, then one line per object, optionally with its name."""
+        def pct(x: float | None) -> str:
+            return "   n/a" if x is None else f"{100.0 * x:6.2f}"
+
+        names = names or {}
+        width = max([len(n) for n in names.values()] + [0])
+        lines = [f"AR      {pct(self.ar)}", f"AR_VSD  {pct(self.ar_vsd)}", f"AR_MSSD {pct(self.ar_mssd)}",
+                 f"AR_MSPD {pct(self.ar_mspd)}",
+                 f"images {self.num_images}, targets {self.num_targets}, estimates {self.num_estimates} "
+                 f"({self.num_estimates_used} used)", "",
+                 f"{'obj_id':>6} {'':<{width}} {'targets':>7} {'AR_VSD':>7} {'AR_MSSD':>7} {'AR_MSPD':>7} {'AR':>7}"]
+        for o, row in self.per_object_ar().items():
+            lines.append(f"{o:>6} {names.get(o, ''):<{width}} {self.per_object_targets[o]:>7} "
+                         f"{pct(row['ar_vsd']):>7} {pct(row['ar_mssd']):>7} {pct(row['ar_mspd']):>7} "
+                         f"{pct(row['ar']):>7}")
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
     def to_dict(self) -> dict:
         """A JSON-ready dictionary (obj_id keys as strings)."""
         d = {"ar": self.ar, "ar_vsd": self.ar_vsd, "ar_mssd": self.ar_mssd, "ar_mspd": self.ar_mspd,

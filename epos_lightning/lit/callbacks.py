@@ -3,10 +3,14 @@
 ``SampleRecorder`` writes, for each rank, which training samples it saw and a checksum of its final weights
 (``samples_rank{R}.json``): the evidence that a distributed run sharded the data and kept the replicas in sync.
 ``BopResultsWriter`` turns ``epos predict`` into a BOP19 results CSV and a PNG grid of pose overlays.
+``TrainingSpeed`` logs training images per second over the whole run, data loading included and validation
+excluded (Lightning's ``ThroughputMonitor`` reports windowed rates and takes a Python callable, which a YAML
+config cannot give).
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +41,47 @@ class SampleRecorder(Callback):
                            "weights_checksum": checksum, "global_step": trainer.global_step})
 
 
+
+
+class TrainingSpeed(Callback):
+    """Training images per second (this rank), averaged since the start of fitting; validation time is left out.
+
+    Logged as ``train/images_per_s`` every ``log_every_n_steps``; ``images``, ``seconds`` and ``images_per_s``
+    hold the totals when fitting ends.
+    """
+
+    def __init__(self) -> None:
+        self.images, self.seconds = 0, 0.0
+        self._t0: float | None = None
+
+    @property
+    def images_per_s(self) -> float:
+        return self.images / self.seconds if self.seconds > 0 else 0.0
+
+    def _pause(self) -> None:
+        if self._t0 is not None:
+            self.seconds += time.perf_counter() - self._t0
+            self._t0 = None
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        self._t0 = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.images += int(batch["image"].shape[0])
+        if trainer.global_step % max(trainer.log_every_n_steps, 1) == 0 and self._t0 is not None:
+            elapsed = self.seconds + time.perf_counter() - self._t0
+            pl_module.log("train/images_per_s", self.images / max(elapsed, 1e-9), on_step=True, on_epoch=False,
+                          batch_size=1)
+
+    def on_validation_start(self, trainer, pl_module) -> None:
+        self._pause()
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if trainer.state.fn == "fit":
+            self._t0 = time.perf_counter()
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        self._pause()
 
 
 class BopResultsWriter(BasePredictionWriter):

@@ -73,6 +73,8 @@ class EposModule(LightningModule):
         tau_b: relative fragment threshold of the correspondences (paper: 0.5).
         pose_max_correspondences: cap per (image, object), highest confidence first (None: no cap).
         fit_max_iterations: tau_i of the fitter (paper: 400).
+        use_regression: 3D points of the correspondences from the regressed fragment coordinates (the method);
+            ``False`` takes the fragment centres instead (the paper's ablation, Tab. 3).
     """
 
     def __init__(
@@ -103,6 +105,7 @@ class EposModule(LightningModule):
         tau_b: float = 0.5,
         pose_max_correspondences: int | None = 4000,
         fit_max_iterations: int = 400,
+        use_regression: bool = True,
     ):
         super().__init__()
         if optimizer not in ("sgd", "adam", "adamw"):
@@ -253,17 +256,13 @@ class EposModule(LightningModule):
         take = min(batch["image"].shape[0], hp.pose_val_images - self._pose_images)
         if take <= 0:
             return
-        from epos_lightning.inference import PoseEstimator
         from epos_lightning.render.renderer import Instance
         from epos_lightning.vis import draw_pose_overlay
 
         evaluator = self._pose_evaluator(batch)
         obj_ids = [m.obj_id for m in evaluator.models]
         targets = self.batch_targets(batch)[:take]
-        estimator = PoseEstimator(self.net, self.fragment_centers_mm, self.fragment_sizes_mm, tau_a=hp.tau_a,
-                                  tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
-                                  max_iterations=hp.fit_max_iterations)
-        est = estimator(batch["image"][:take], batch["K"][:take], targets)
+        est = self.pose_estimator()(batch["image"][:take], batch["K"][:take], targets)
         panels = []
         for b in range(take):
             valid = batch["gt_valid"][b].cpu()
@@ -354,13 +353,16 @@ class EposModule(LightningModule):
         """Poses of the batch's targets (``PoseEstimates``); with a bare image tensor, the network output."""
         if not isinstance(batch, dict):
             return self(batch)
+        return self.pose_estimator()(batch["image"], batch["K"], self.batch_targets(batch))
+
+    def pose_estimator(self):
+        """The inference of the method on this network and these fragments, with the module's settings."""
         from epos_lightning.inference import PoseEstimator
 
         hp = self.hparams
-        estimator = PoseEstimator(self.net, self.fragment_centers_mm, self.fragment_sizes_mm, tau_a=hp.tau_a,
-                                  tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
-                                  max_iterations=hp.fit_max_iterations)
-        return estimator(batch["image"], batch["K"], self.batch_targets(batch))
+        return PoseEstimator(self.net, self.fragment_centers_mm, self.fragment_sizes_mm, tau_a=hp.tau_a,
+                             tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
+                             max_iterations=hp.fit_max_iterations, use_regression=hp.use_regression)
 
     def _log_panels(self, batch, out: EposSparseOutput, metrics: PixelMetrics, stage: str) -> None:
         if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:
