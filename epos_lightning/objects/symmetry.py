@@ -103,26 +103,22 @@ def _axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
     return axis, angle
 
 
-def vertex_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
-    """(V, 3) vertex colours in [0, 1], or None when the mesh has a single colour (or none)."""
+def corner_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """(F, 3, 3) colours in [0, 1] of the three corners of every face (from vertex, face or texture colours), or
+    None when the mesh has a single colour or none."""
     visual = mesh.visual
     if visual.kind == "texture":
         visual = visual.to_color()
     if visual.kind == "face":
-        # Per-face colours: the symmetry test interpolates per vertex, so duplicate nothing and use face colours
-        # through the vertices of each face only when they agree; otherwise treat as uncoloured.
-        fc = np.asarray(visual.face_colors)[:, :3]
-        if len(np.unique(fc, axis=0)) <= 1:
-            return None
-        vc = np.zeros((len(mesh.vertices), 3))
-        vc[mesh.faces.reshape(-1)] = np.repeat(fc, 3, axis=0)
-        return vc / 255.0
-    if visual.kind != "vertex":
+        fc = np.asarray(visual.face_colors)[:, :3].astype(np.float64)
+        corners = np.repeat(fc[:, None, :], 3, axis=1)
+    elif visual.kind == "vertex" and len(visual.vertex_colors) == len(mesh.vertices):
+        corners = np.asarray(visual.vertex_colors)[:, :3].astype(np.float64)[mesh.faces]
+    else:
         return None
-    vc = np.asarray(visual.vertex_colors)[:, :3].astype(np.float64)
-    if len(vc) != len(mesh.vertices) or len(np.unique(vc, axis=0)) <= 1:
+    if len(np.unique(corners.reshape(-1, 3), axis=0)) <= 1:
         return None
-    return vc / 255.0
+    return corners / 255.0
 
 
 def surface_moments(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
@@ -150,11 +146,11 @@ class _SurfaceTest:
     point-to-triangle distance, over the triangles that can be that close (by centroid distance and triangle size).
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, centre: np.ndarray, colors: np.ndarray | None, num_test: int,
+    def __init__(self, mesh: trimesh.Trimesh, centre: np.ndarray, vc: np.ndarray | None, num_test: int,
                  num_dense: int, seed: int):
+        """``vc``: (F, 3, 3) corner colours in [0, 1], or None to ignore colour."""
         self.centre = centre
         self.tri = np.asarray(mesh.triangles, dtype=np.float64)
-        vc = None if colors is None else np.asarray(colors, dtype=np.float64)[mesh.faces]  # (F, 3 corners, 3)
         dense, dense_face = trimesh.sample.sample_surface(mesh, num_dense, seed=seed)
         self.tree = cKDTree(dense)
         self.dense_colors = None if vc is None else _colour_at(self.tri, vc, dense, dense_face)
@@ -184,11 +180,13 @@ class _SurfaceTest:
     def distances(self, R: np.ndarray, tol: float, count: int | None = None
                   ) -> tuple[np.ndarray, np.ndarray | None, bool]:
         """Per test point: an upper bound of the distance (mm) of its image under R to the surface (exact where
-        the bound is above ``tol``), the colour difference to the nearest surface sample, and whether the test
-        already failed on the lower bound (then the distances are only the bounds)."""
+        the bound is above ``tol``), the colour difference to the best matching of the 4 nearest surface samples
+        (one sample alone may lie across a colour border), and whether the test already failed on the lower bound
+        (then the distances are only the bounds)."""
         p = self.points if count is None else self.points[:count]
         x = p @ R.T + self.centre
-        d, idx = self.tree.query(x)
+        dk, idx = self.tree.query(x, k=4)
+        d = dk[:, 0]
         if bool((d - self.gap > tol).any()):
             return d, None, True
         unsure = d > tol
@@ -198,7 +196,7 @@ class _SurfaceTest:
         if self.colors is None:
             return d, None, False
         ref = self.colors if count is None else self.colors[:count]
-        return d, np.abs(self.dense_colors[idx] - ref).max(1), False
+        return d, np.abs(self.dense_colors[idx] - ref[:, None]).max(2).min(1), False
 
     def exact_max(self, R: np.ndarray, count: int = 256) -> float:
         """Largest exact distance (mm) to the surface of the images of the first ``count`` test points."""
@@ -282,7 +280,7 @@ def detect_symmetries(mesh: trimesh.Trimesh, tolerance: float = 0.01, colors: np
         mesh: the object's mesh in mm (the BOP model frame).
         tolerance: accept a rotation when every test point lands within ``tolerance * diameter`` of the surface.
         colors: (V, 3) vertex colours in [0, 1] that a symmetry must preserve, None to ignore colour, or "auto"
-            to take them from the mesh (ignored when the mesh has one colour).
+            to take them from the mesh (vertex, face or texture colours; ignored when the mesh has one colour).
         num_test_points, num_dense_points: surface sample sizes (test points; KD-tree over the dense sample).
         seed: sampling seed (the result is deterministic for a seed).
         max_group_size: safety bound on the closure of the accepted rotations.
@@ -297,7 +295,13 @@ def detect_symmetries(mesh: trimesh.Trimesh, tolerance: float = 0.01, colors: np
     if isinstance(colors, str):
         if colors != "auto":
             raise ValueError(f"colors: expected an array, None or 'auto', got {colors!r}")
-        colors = vertex_colors(mesh)
+        colors = corner_colors(mesh)
+    elif colors is not None:
+        colors = np.asarray(colors, dtype=np.float64)
+        if colors.shape != (len(mesh.vertices), 3):
+            raise ValueError(f"colors: expected shape ({len(mesh.vertices)}, 3) (one RGB per vertex), got "
+                             f"{colors.shape}")
+        colors = colors[mesh.faces]
     diameter = mesh_diameter(np.asarray(mesh.vertices))
     tol = tolerance * diameter
     centre, cov = surface_moments(mesh)

@@ -80,15 +80,22 @@ def test_tilted_hexagonal_prism_has_the_dihedral_group():
     assert ang.min(1).max() < 2e-3 and ang.min(0).max() < 2e-3
 
 
-def test_colour_keeps_only_the_flip_that_keeps_the_coloured_face():
+@pytest.mark.parametrize("kind", ["vertex", "face"])
+def test_colour_keeps_only_the_flip_that_keeps_the_coloured_face(kind):
     box = trimesh.creation.box(extents=(80.0, 60.0, 40.0))
     colours = np.where(box.face_normals[:, 2:3] > 0.5, [[220, 30, 30]], [[120, 120, 120]])
-    report = detect_symmetries(_finish(box, colours))
+    if kind == "face":  # 12 triangles with face colours, as trimesh reads them from many files
+        mesh = box.copy()
+        mesh.visual.face_colors = colours
+    else:  # subdivided with per-vertex colours, as the procedural objects and prepared models are
+        mesh = _finish(box, colours)
+    assert mesh.visual.kind == kind
+    report = detect_symmetries(mesh)
     assert len(report.symmetries_discrete) == 1
     M = np.reshape(report.symmetries_discrete[0], (4, 4))
     assert np.allclose(M, np.diag([-1.0, -1.0, 1.0, 1.0]), atol=1e-6)  # 180 deg about z, the red face's normal
     # Without the colour test the box has its three flips.
-    assert len(detect_symmetries(_finish(box, colours), colors=None).symmetries_discrete) == 3
+    assert len(detect_symmetries(mesh, colors=None).symmetries_discrete) == 3
 
 
 def test_offsets_of_an_off_centre_axis_and_bad_arguments():
