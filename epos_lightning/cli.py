@@ -8,6 +8,7 @@ bars and learning-rate monitoring come from the config files in ``configs/``.
     epos fit -c configs/demo.yaml --ckpt_path outputs/demo/lightning/version_0/checkpoints/last.ckpt
     epos fit -c configs/lmo.yaml --data.train_source /data/bop/lmo --trainer.devices 4 --trainer.strategy ddp
     epos doctor     # checks the rendering set-up
+    epos objects prepare meshes/ --out my_objects --units m    # your own meshes -> models, symmetries, fragments
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ def run_cli(args: list[str] | None = None, run: bool = True) -> EposCLI:
 
 
 def main(args: list[str] | None = None) -> None:
-    """Entry point of the ``epos`` console script: ``epos doctor`` or the LightningCLI subcommands."""
+    """Entry point of the ``epos`` console script: ``epos doctor``, ``epos objects prepare`` or the LightningCLI
+    subcommands."""
     import sys
 
     argv = sys.argv[1:] if args is None else args
@@ -48,6 +50,10 @@ def main(args: list[str] | None = None) -> None:
         from epos_lightning.doctor import run_doctor
 
         sys.exit(run_doctor())
+    if argv[:1] == ["objects"]:
+        from epos_lightning.objects.prepare import main as objects_main
+
+        sys.exit(objects_main(argv[1:]))
     run_cli(args)
 
 
