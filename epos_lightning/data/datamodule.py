@@ -18,8 +18,10 @@ from torch.utils.data import DataLoader
 
 from epos_lightning.data.augment import PhotometricAugmentation
 from epos_lightning.data.datasets import BopScenes, ImageFolder, SyntheticScenes
+from epos_lightning.data.scenes import PhotoBackgrounds
 from epos_lightning.objects.fragments import Fragments, load_or_compute_fragments
 from epos_lightning.objects.model import ObjectModel, load_models
+from epos_lightning.objects.prepare import fragment_cache_of, models_dir_of
 from epos_lightning.objects.procedural import procedural_objects
 
 
@@ -27,8 +29,9 @@ class EposDataModule(L.LightningDataModule):
     """Data for EPOS training and validation.
 
     Args:
-        objects: ``"procedural"``, a BOP models folder (``obj_XXXXXX.ply`` + ``models_info.json``), or None for
-            the ``models`` folder of ``train_source`` when that is a BOP dataset.
+        objects: ``"procedural"``, a BOP models folder (``obj_XXXXXX.ply`` + ``models_info.json``), a folder
+            written by ``epos objects prepare`` (its ``models/``), or None for the ``models`` folder of
+            ``train_source`` when that is a BOP dataset.
         object_ids: BOP obj_ids to use (default: all in the folder).
         num_fragments: fragments per object (the paper: 64).
         image_width, image_height: input size in px (BOP images are resized to it); stride: output stride.
@@ -38,7 +41,10 @@ class EposDataModule(L.LightningDataModule):
         objects_per_image, distance_mm: synthetic scene ranges.
         augment: photometric augmentation of training batches (kornia), with its strengths below.
         use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
-        fragment_cache_dir: where fragments are cached (default ``~/.cache/epos_lightning/fragments``).
+        fragment_cache_dir: where fragments are cached (default: the ``fragments/`` folder of a prepared objects
+            folder, else ``~/.cache/epos_lightning/fragments``).
+        backgrounds_dir: a folder of photos behind the synthetic scenes (random crops, resized); None for the
+            procedural backgrounds.
         predict_source: what ``epos predict`` runs on: a BOP dataset folder (split ``val_split``) or a folder of
             images; default ``val_source``. predict_camera: the camera JSON (fx, fy, cx, cy, width, height) of an
             image folder. predict_targets: {obj_id: instances} to look for in every image of an image folder.
@@ -55,7 +61,7 @@ class EposDataModule(L.LightningDataModule):
                  max_blur_sigma: float = 1.5, use_masks_visib: bool = False, max_instances: int = 16,
                  min_visib_fract: float = 0.1, seed: int = 0, fragment_cache_dir: str | None = None,
                  predict_source: str | None = None, predict_camera: str | None = None,
-                 predict_targets: dict[int, int] | None = None):
+                 predict_targets: dict[int, int] | None = None, backgrounds_dir: str | None = None):
         super().__init__()
         if num_fragments < 1:
             raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments}")
@@ -75,6 +81,9 @@ class EposDataModule(L.LightningDataModule):
         self.use_masks_visib, self.max_instances = use_masks_visib, max_instances
         self.min_visib_fract, self.seed = min_visib_fract, seed
         self.fragment_cache_dir = fragment_cache_dir
+        self.backgrounds_dir = backgrounds_dir
+        # Checked now, not at the first rendered sample: a bad folder fails before the model is built.
+        self.backgrounds = PhotoBackgrounds(backgrounds_dir) if backgrounds_dir is not None else None
         self.predict_source, self.predict_camera = predict_source, predict_camera
         self.predict_targets = predict_targets
         self.augmentation = PhotometricAugmentation(brightness, contrast, saturation, hue,
@@ -87,8 +96,9 @@ class EposDataModule(L.LightningDataModule):
     def models(self) -> list[ObjectModel]:
         if self.objects is None:
             if self.train_source == "synthetic":
-                raise ValueError("data.objects: give 'procedural' or a BOP models folder (objects default to "
-                                 "the models of train_source only when that is a BOP dataset)")
+                raise ValueError("data.objects: give 'procedural', a folder written by `epos objects prepare` or a "
+                                 "BOP models folder (objects default to the models of train_source only when that "
+                                 "is a BOP dataset)")
             return load_models(f"{self.train_source}/models", self.object_ids)
         if self.objects == "procedural":
             models = procedural_objects()
@@ -99,12 +109,18 @@ class EposDataModule(L.LightningDataModule):
                     raise ValueError(f"object_ids: {bad} are not procedural objects (known: {sorted(known)})")
                 models = [m for m in models if m.obj_id in self.object_ids]
             return models
-        return load_models(self.objects, self.object_ids)
+        try:
+            models_dir = models_dir_of(self.objects)
+        except FileNotFoundError as e:
+            raise FileNotFoundError(f"data.objects: {e}") from None
+        return load_models(models_dir, self.object_ids)
 
     @cached_property
     def fragments(self) -> list[Fragments]:
-        return [load_or_compute_fragments(m.vertices, self.num_fragments_, self.fragment_cache_dir)
-                for m in self.models]
+        cache = self.fragment_cache_dir
+        if cache is None and self.objects not in (None, "procedural"):
+            cache = fragment_cache_of(self.objects)  # the one `epos objects prepare` filled
+        return [load_or_compute_fragments(m.vertices, self.num_fragments_, cache) for m in self.models]
 
     @property
     def num_objects(self) -> int:
@@ -135,7 +151,7 @@ class EposDataModule(L.LightningDataModule):
         if source == "synthetic":
             return SyntheticScenes(self.models, self.fragments, num_samples=samples,
                                    objects_per_image=self.objects_per_image, distance_mm=self.distance_mm,
-                                   seed=seed, **common)
+                                   seed=seed, backgrounds=self.backgrounds, **common)
         ds = BopScenes(source, self.models, self.fragments, split=split, use_masks_visib=self.use_masks_visib,
                        **common)
         if samples and samples < len(ds):

@@ -28,6 +28,7 @@ from torch.utils.data import Dataset
 
 from epos_lightning.bop import io
 from epos_lightning.bop.dataset import BopDataset
+from epos_lightning.data.scenes import PhotoBackgrounds
 from epos_lightning.data.synthesize import render_scene
 from epos_lightning.objects.fragments import Fragments
 from epos_lightning.objects.model import ObjectModel
@@ -107,12 +108,14 @@ class SyntheticScenes(_GTDataset):
         objects_per_image: (min, max) number of instances per image.
         distance_mm: (min, max) camera distance of the object origins.
         focal_px: focal length; default: 572.4 px scaled to the width.
+        backgrounds: photos behind the objects (:class:`PhotoBackgrounds`); None for procedural backgrounds.
     """
 
     def __init__(self, models: list[ObjectModel], fragments: list[Fragments], num_samples: int = 1000,
                  width: int = 640, height: int = 480, stride: int = 4, objects_per_image: tuple[int, int] = (1, 5),
                  distance_mm: tuple[float, float] = (400.0, 1200.0), focal_px: float | None = None, seed: int = 0,
-                 max_instances: int = 16, min_visib_fract: float = 0.1, repeat_objects: bool = False):
+                 max_instances: int = 16, min_visib_fract: float = 0.1, repeat_objects: bool = False,
+                 backgrounds: PhotoBackgrounds | None = None):
         super().__init__(models, fragments, width, height, stride, max_instances, min_visib_fract)
         if not 1 <= objects_per_image[0] <= objects_per_image[1] <= max_instances:
             raise ValueError(f"objects_per_image: need 1 <= min <= max <= max_instances, got {objects_per_image}")
@@ -122,6 +125,7 @@ class SyntheticScenes(_GTDataset):
         self.K = default_intrinsics(width, height, focal_px)
         self.seed = int(seed)
         self.repeat_objects = repeat_objects
+        self.backgrounds = backgrounds
 
     def __len__(self) -> int:
         return self.num_samples
@@ -132,7 +136,7 @@ class SyntheticScenes(_GTDataset):
         rng = np.random.default_rng([self.seed, index])
         n = int(rng.integers(self.objects_per_image[0], self.objects_per_image[1] + 1))
         scene = render_scene(self.renderer, rng, self.K, self.width, self.height, n, self.distance_mm,
-                             self.repeat_objects)
+                             self.repeat_objects, self.backgrounds)
         return self._sample(scene.rgb, self.K, scene.instances, im_id=index, depth_mm=scene.depth_mm)
 
 

@@ -1,12 +1,16 @@
-"""Random scenes: object poses in front of the camera, lighting and procedural backgrounds.
+"""Random scenes: object poses in front of the camera, lighting and backgrounds.
 
-Shared by the on-the-fly training data (:mod:`epos_lightning.data.synthetic`) and the BOP dataset writer
+Shared by the on-the-fly training data (:mod:`epos_lightning.data.datasets`) and the BOP dataset writer
 (:mod:`epos_lightning.data.synthesize`). Everything is drawn from a numpy ``Generator`` so a scene is a pure
-function of its seed. The backgrounds are procedural (no photo sets are available offline): a colour gradient,
-low-frequency colour noise, random rectangles and disks, and fine grain, blended at random strengths.
+function of its seed. The default backgrounds are procedural (no photo sets are available offline): a colour
+gradient, low-frequency colour noise, random rectangles and disks, and fine grain, blended at random strengths.
+:class:`PhotoBackgrounds` uses a folder of the user's own photos instead: a random crop of a random photo (the
+output's aspect ratio, 40-100 % of the largest such crop, randomly mirrored), resized with antialiasing.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -87,3 +91,71 @@ def procedural_background(rng: np.random.Generator, height: int, width: int) -> 
     img = F.interpolate(img[None], size=(height, width), mode="bilinear", align_corners=False)[0]
     img = img + float(rng.uniform(0.0, 0.08)) * torch.randn(3, height, width, generator=gen)
     return (img.clamp(0, 1).permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()
+
+
+#: File types :class:`PhotoBackgrounds` reads.
+PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+class PhotoBackgrounds:
+    """Backgrounds cut from a folder of photos (not recursive); picklable, so DataLoader workers can use it.
+
+    Files whose header Pillow cannot read are skipped with a warning at construction.
+
+    Raises:
+        FileNotFoundError / ValueError: naming the folder, when it is missing or has no readable image.
+    """
+
+    def __init__(self, folder: str | Path, min_crop: float = 0.4):
+        import warnings
+
+        from PIL import Image
+
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise FileNotFoundError(f"{self.folder}: backgrounds folder not found")
+        if not 0.0 < min_crop <= 1.0:
+            raise ValueError(f"min_crop: expected a fraction in (0, 1], got {min_crop}")
+        self.min_crop = float(min_crop)
+        candidates = sorted(p for p in self.folder.iterdir() if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES)
+        self.files, bad = [], []
+        for p in candidates:
+            try:
+                with Image.open(p) as im:  # reads the header only
+                    ok = im.width >= 2 and im.height >= 2
+            except Exception:
+                ok = False
+            (self.files if ok else bad).append(p)
+        if not self.files:
+            found = f"{len(candidates)} unreadable image file(s)" if candidates else "no image files"
+            raise ValueError(f"{self.folder}: no readable background images ({found}; expected "
+                             f"{', '.join(PHOTO_SUFFIXES)})")
+        if bad:
+            warnings.warn(f"{self.folder}: skipping {len(bad)} unreadable image(s), e.g. {bad[0].name}",
+                          stacklevel=2)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __call__(self, rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+        """A random (H, W, 3) uint8 background."""
+        from PIL import Image
+
+        path = self.files[int(rng.integers(len(self.files)))]
+        try:
+            with Image.open(path) as im:
+                photo = np.array(im.convert("RGB"))
+        except Exception as e:
+            raise ValueError(f"{path}: cannot read the background image ({type(e).__name__}: {e})") from e
+        h0, w0 = photo.shape[:2]
+        # The largest crop with the output's aspect ratio, scaled down at random.
+        ch, cw = (h0, h0 * width / height) if h0 * width / height <= w0 else (w0 * height / width, w0)
+        s = rng.uniform(self.min_crop, 1.0)
+        ch, cw = max(1, int(round(ch * s))), max(1, int(round(cw * s)))
+        y0 = int(rng.integers(0, h0 - ch + 1))
+        x0 = int(rng.integers(0, w0 - cw + 1))
+        crop = torch.from_numpy(np.ascontiguousarray(photo[y0:y0 + ch, x0:x0 + cw])).permute(2, 0, 1)[None].float()
+        out = F.interpolate(crop, size=(height, width), mode="bilinear", antialias=True, align_corners=False)[0]
+        if rng.random() < 0.5:
+            out = out.flip(-1)
+        return out.round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from epos_lightning.bop import io
-from epos_lightning.data.scenes import procedural_background, random_lighting, sample_instances
+from epos_lightning.data.scenes import PhotoBackgrounds, procedural_background, random_lighting, sample_instances
 from epos_lightning.objects.model import ObjectModel, save_models
 from epos_lightning.render.gt_maps import render_alone_on_large_canvas
 from epos_lightning.render.renderer import Instance, Renderer
@@ -37,12 +37,13 @@ class SceneImage:
 
 def render_scene(renderer: Renderer, rng: np.random.Generator, K: np.ndarray, width: int, height: int,
                  num_instances: int, distance_mm: tuple[float, float] = (400.0, 1200.0),
-                 repeat_objects: bool = False) -> SceneImage:
-    """Draw and render one random scene (poses, light, procedural background)."""
+                 repeat_objects: bool = False, backgrounds: PhotoBackgrounds | None = None) -> SceneImage:
+    """Draw and render one random scene (poses, light, background: a photo crop from ``backgrounds``, else a
+    procedural one)."""
     instances = sample_instances(rng, len(renderer.meshes), K, width, height, num_instances, distance_mm,
                                  repeat_objects=repeat_objects)
     out = renderer.render(K, instances, width, height, rgb=True, lighting=random_lighting(rng))
-    bg = procedural_background(rng, height, width)
+    bg = (procedural_background if backgrounds is None else backgrounds)(rng, height, width)
     rgb = np.where((out.instance >= 0)[..., None], out.rgb, bg)
     return SceneImage(rgb=rgb, depth_mm=out.depth_mm, instance=out.instance, instances=instances)
 
