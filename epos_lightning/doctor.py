@@ -1,7 +1,7 @@
 """``epos doctor``: a self-check of the set-up, the most common failure of 6D-pose code being the renderer.
 
 It prints the Python, torch and CUDA versions, the OpenGL platform chosen and why, renders a test scene and times
-it, checks the pixel-centre convention on this machine (a rendered silhouette against the kornia projection of
+it, names the GL renderer (so a software rasteriser behind EGL is not mistaken for the GPU), checks the pixel-centre convention on this machine (a rendered silhouette against the kornia projection of
 the same mesh), and ends with a one-line verdict. When rendering cannot work it exits non-zero with the fix.
 """
 
@@ -50,6 +50,14 @@ def run_doctor() -> int:
         print(f"verdict  rendering does not work here. Fix: {_fix_for(gl_platform)}")
         return 1
     print(f"render   320x240 RGB + depth + instance ids in {ms:.1f} ms")
+    try:
+        gl = renderer.gl_strings()
+    except Exception:  # informative only; the render itself worked
+        gl = {}
+    if gl:
+        software = any(w in gl["renderer"].lower() for w in ("llvmpipe", "softpipe", "swrast"))
+        print(f"GL       {gl['renderer']} ({gl['vendor']}), OpenGL {gl['version']}"
+              + ("; a software rasteriser: no GPU is used" if software else ""))
     # The box is centred on the optical axis, so the silhouette is symmetric about the projection of its centre
     # (kornia): the centroid of the covered pixel centres lands there exactly, while a half-pixel error of the
     # convention moves it by about 0.5 px.

@@ -107,6 +107,18 @@ class Renderer:
             self._contexts[key] = _Context(import_pyrender(), self.meshes, *key)
         return self._contexts[key]
 
+    def gl_strings(self) -> dict[str, str]:
+        """GL_VENDOR, GL_RENDERER and GL_VERSION of this process's context (after a first render), e.g. to tell a
+        software rasteriser (Mesa llvmpipe) from a GPU; empty when nothing was rendered yet."""
+        if self._pid != os.getpid() or not self._contexts:
+            return {}
+        ctx = next(iter(self._contexts.values()))
+        ctx.renderer._platform.make_current()
+        from OpenGL.GL import GL_RENDERER, GL_VENDOR, GL_VERSION, glGetString
+
+        return {k: glGetString(v).decode(errors="replace") for k, v in
+                (("vendor", GL_VENDOR), ("renderer", GL_RENDERER), ("version", GL_VERSION))}
+
     def delete(self) -> None:
         """Free the GL contexts of this process."""
         if self._pid == os.getpid():
