@@ -99,9 +99,9 @@ def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
     return done
 
 
-def predict_and_score(config: str, out: Path, bop_root: Path, extra: list[str], trained: dict) -> dict:
-    """``epos predict`` on the test set (CSV, per-image JSON, overlays), then BOP19 scores of the CSV."""
-    results = out / "results"
+def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[str], trained: dict) -> dict:
+    """``epos predict`` on the test set (CSV, per-image JSON, overlays in ``results``), then BOP19 scores of the
+    CSV; also the mean correspondences and fitting iterations per (image, object) estimate."""
     args = ["-c", config, *extra, "--trainer.logger=false", f"--trainer.default_root_dir={results}",
             "--data.val_source", str(bop_root),
             "--data.val_split", SPLIT, "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
@@ -115,13 +115,22 @@ def predict_and_score(config: str, out: Path, bop_root: Path, extra: list[str], 
                                       return_predictions=True)
     per_image = {part: sum(getattr(p.times, part) for p in predictions) / max(n, 1)
                  for part in ("network", "correspondences", "fitting")}
+    found = [p for p in predictions if len(p.score)]
+    correspondences = float(torch.cat([p.num_correspondences for p in found]).float().mean()) if found else 0.0
+    iterations = float(torch.cat([p.iterations for p in found]).float().mean()) if found else 0.0
     csv = results / result_filename(METHOD, DATASET, SPLIT)
     dataset = BopDataset(bop_root, SPLIT)
     t = time.perf_counter()
-    scores = evaluate_bop19(dataset, read_results_csv(csv, known_obj_ids=set(dataset.obj_ids)))
+    if csv.is_file():
+        estimates = read_results_csv(csv, known_obj_ids=set(dataset.obj_ids))
+    else:
+        print(f"      no pose was found on any image, so there is no {csv.name}; every target counts as missed")
+        estimates = []
+    scores = evaluate_bop19(dataset, estimates)
     print(f"[4/4] BOP19 evaluation of {csv.name}: {time.perf_counter() - t:.1f} s")
     record = {"checkpoint": trained["checkpoint"], "csv": str(csv), "overlays": str(csv.with_name(csv.stem + "_overlays.png")),
-              "seconds_per_image": per_image, "scores": scores.to_dict(), "table": scores.format_table(
+              "seconds_per_image": per_image, "correspondences_per_estimate": correspondences,
+              "iterations_per_estimate": iterations, "scores": scores.to_dict(), "table": scores.format_table(
                   {m.obj_id: m.name + (" (symmetric)" if len(m.symmetry_transformations()[0]) > 1 else "")
                    for m in procedural_objects()})}
     write_json_atomic(results / f"{csv.stem}_scores.json", record["scores"])
@@ -167,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     trained = train(a.config, out, extra, state)
     res = state.get("results")
     if a.reevaluate or not res or res.get("checkpoint") != trained["checkpoint"] or not Path(res["csv"]).is_file():
-        state["results"] = predict_and_score(a.config, out, bop_root, extra, trained)
+        state["results"] = predict_and_score(a.config, out / "results", bop_root, extra, trained)
         write_json_atomic(state_path, state)
     else:
         print("[3/4] [4/4] reusing the scores of this checkpoint (--reevaluate predicts and scores again)")
