@@ -21,13 +21,15 @@ GL context lazily in whichever process (DataLoader worker) renders first.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from epos_lightning.bop import io
-from epos_lightning.bop.dataset import BopDataset
+from epos_lightning.bop.dataset import BopDataset, ImageKey
 from epos_lightning.data.scenes import PhotoBackgrounds
 from epos_lightning.data.synthesize import render_scene
 from epos_lightning.objects.fragments import Fragments
@@ -170,8 +172,6 @@ class ImageFolder(Dataset):
 
     def __init__(self, folder: str, camera: str, num_objects: int, targets: dict[int, int], width: int = 640,
                  height: int = 480, max_instances: int = 16):
-        from pathlib import Path
-
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise FileNotFoundError(f"{self.folder}: image folder not found")
@@ -188,6 +188,10 @@ class ImageFolder(Dataset):
 
     def __len__(self) -> int:
         return len(self.files)
+
+    def image_file(self, scene_id: int, im_id: int) -> Path:
+        """The image file of sample ``im_id`` (``scene_id`` is always 0), for the per-image outputs of prediction."""
+        return self.files[im_id]
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         path = self.files[index]
@@ -230,6 +234,10 @@ class BopScenes(_GTDataset):
 
     def __len__(self) -> int:
         return len(self.keys)
+
+    def image_file(self, scene_id: int, im_id: int) -> Path:
+        """The image file of (scene_id, im_id), for the per-image outputs of prediction."""
+        return self.bop.image_path(ImageKey(scene_id, im_id))
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         key = self.keys[index]

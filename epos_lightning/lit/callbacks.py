@@ -92,7 +92,8 @@ class BopResultsWriter(BasePredictionWriter):
         out_dir: output folder.
         method: method name (no ``_`` or ``-``); dataset, split: the BOP dataset name and split for the file name.
         overlays: how many images get an overlay panel in ``<name>_overlays.png`` (0: none).
-        per_image_json: also write ``poses/<scene>_<im>.json`` per image: obj_id, score, R (3x3), t (mm).
+        per_image_json: also write ``poses/<scene>_<im>.json`` for every image, also those without estimates:
+            the image file, the time and per estimate obj_id, score, R_m2c (3x3) and t_m2c_mm (3,).
     """
 
     def __init__(self, out_dir: str = "outputs/predict", method: str = "eposlightning", dataset: str = "dataset",
@@ -103,6 +104,7 @@ class BopResultsWriter(BasePredictionWriter):
         self.overlays = overlays
         self.per_image_json = per_image_json
         self.estimates: list[PoseEstimate] = []
+        self.images: dict[tuple[int, int], tuple[float, Path | None]] = {}  # (scene, im) -> (time s, image file)
         self.panels: list = []
         self._renderer = None
 
@@ -114,6 +116,10 @@ class BopResultsWriter(BasePredictionWriter):
         obj_ids = dm.obj_ids
         B = batch["image"].shape[0]
         per_image = prediction.times.total / max(B, 1)
+        image_file = getattr(_predict_dataset(trainer, dataloader_idx), "image_file", None)
+        for b in range(B):
+            key = (int(batch["scene_id"][b]), int(batch["im_id"][b]))
+            self.images[key] = (per_image, image_file(*key) if image_file is not None else None)
         for e in range(len(prediction.score)):
             b = int(prediction.image[e])
             self.estimates.append(PoseEstimate(int(batch["scene_id"][b]), int(batch["im_id"][b]),
@@ -145,13 +151,25 @@ class BopResultsWriter(BasePredictionWriter):
             write_results_csv(path, self.estimates)
         if self.panels:
             write_image(self.out_dir / (path.stem + "_overlays.png"), overlay_grid(self.panels))
-        per_image: dict[tuple[int, int], list[PoseEstimate]] = {}
+        per_image: dict[tuple[int, int], list[PoseEstimate]] = {key: [] for key in self.images}
         for e in self.estimates:
             per_image.setdefault((e.scene_id, e.im_id), []).append(e)
         if self.per_image_json:
             for (s, i), ests in sorted(per_image.items()):
+                time_s, image = self.images.get((s, i), (ests[0].time if ests else 0.0, None))
                 poses = [{"obj_id": e.obj_id, "score": e.score, "R_m2c": np.asarray(e.R_m2c).tolist(),
                           "t_m2c_mm": np.asarray(e.t_m2c).tolist()} for e in ests]
                 write_json_atomic(self.out_dir / "poses" / f"{s:06d}_{i:06d}.json",
-                                  {"scene_id": s, "im_id": i, "time_s": ests[0].time, "poses": poses})
-        print(f"wrote {len(self.estimates)} estimates of {len(per_image)} images to {path}")
+                                  {"scene_id": s, "im_id": i, "image": None if image is None else image.name,
+                                   "image_path": None if image is None else str(image), "time_s": time_s,
+                                   "poses": poses})
+        print(f"wrote {len(self.estimates)} estimates of {len(per_image)} images to {path}"
+              + (f" and per-image poses to {self.out_dir / 'poses'}" if self.per_image_json else ""))
+
+
+def _predict_dataset(trainer, dataloader_idx: int):
+    """The dataset behind the current predict dataloader (None when Lightning does not expose it)."""
+    loaders = getattr(trainer, "predict_dataloaders", None)
+    if isinstance(loaders, (list, tuple)):
+        loaders = loaders[dataloader_idx] if dataloader_idx < len(loaders) else None
+    return getattr(loaders, "dataset", None)
