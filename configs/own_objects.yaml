@@ -1,0 +1,55 @@
+# Your own objects from their meshes alone: synthetic scenes of them rendered on the fly (random poses, lighting,
+# your background photos or procedural ones), validated on synthetic scenes too. First prepare the meshes:
+#   epos objects prepare my_meshes --out my_objects --units mm
+#   epos fit -c configs/own_objects.yaml --data.objects my_objects --data.backgrounds_dir my_photos
+# data.objects is yours to give (a folder written by `epos objects prepare`); data.backgrounds_dir is optional.
+# Set data.distance_mm to the camera distances your images will show the objects at, and data.image_width/height
+# to the aspect ratio of your camera (images are resized to this size, never cropped).
+# MobileNetV3-Large DeepLabv3+ with Adam, n = 64 fragments (the paper's), 640x480: meant for one GPU; on a CPU use
+# smaller images (e.g. --data.image_width 320 --data.image_height 240) and --data.num_fragments 16.
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  max_steps: 50000
+  val_check_interval: 1000
+  check_val_every_n_epoch: null
+  log_every_n_steps: 20
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: outputs/own_objects
+      name: lightning
+      default_hp_metric: false
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.RichProgressBar
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/loss
+        mode: min
+        save_last: true
+        save_top_k: 1
+        filename: best-{step}
+model:
+  backbone: mobilenet_v3_large
+  freeze_bn: false
+  optimizer: adam
+  lr: 0.001
+  log_images_every_n_steps: 500
+data:
+  objects: null
+  backgrounds_dir: null
+  num_fragments: 64
+  image_width: 640
+  image_height: 480
+  train_source: synthetic
+  val_source: synthetic
+  train_samples: 100000
+  val_samples: 32
+  objects_per_image: [1, 4]
+  distance_mm: [300.0, 1000.0]
+  batch_size: 8
+  num_workers: 4
