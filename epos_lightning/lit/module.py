@@ -256,32 +256,13 @@ class EposModule(LightningModule):
         take = min(batch["image"].shape[0], hp.pose_val_images - self._pose_images)
         if take <= 0:
             return
-        from epos_lightning.render.renderer import Instance
-        from epos_lightning.vis import draw_pose_overlay
-
         evaluator = self._pose_evaluator(batch)
-        obj_ids = [m.obj_id for m in evaluator.models]
         targets = self.batch_targets(batch)[:take]
         est = self.pose_estimator()(batch["image"][:take], batch["K"][:take], targets)
+        self._pose_records.extend(self.pose_records(evaluator, batch, est, targets))
         panels = []
-        for b in range(take):
-            valid = batch["gt_valid"][b].cpu()
-            sel = (est.image == b).nonzero().flatten()
-            K = batch["K"][b].double().cpu().numpy()
-            record = evaluator.image_record(
-                int(batch["scene_id"][b]), int(batch["im_id"][b]),
-                {obj_ids[k]: c for k, c in targets[b]}, [obj_ids[k] for k in batch["gt_obj"][b][valid].tolist()],
-                batch["gt_R"][b][valid].double().cpu(), batch["gt_t"][b][valid].double().cpu(),
-                batch["gt_visib"][b][valid].double().cpu(), [obj_ids[k] for k in est.obj[sel].tolist()],
-                est.score[sel].double(), est.R_m2c[sel].double(), est.t_m2c[sel].double(), K,
-                depth_mm=batch["depth_mm"][b].cpu().numpy() if "vsd" in evaluator.error_types else None)
-            self._pose_records.append(record)
-            if batch_idx == 0 and b < 4 and self.trainer.is_global_zero and isinstance(self.logger, TensorBoardLogger):
-                gts = [Instance(int(k), R.double().numpy(), t.double().numpy()) for k, R, t in
-                       zip(batch["gt_obj"][b][valid].tolist(), batch["gt_R"][b][valid].cpu(), batch["gt_t"][b][valid].cpu())]
-                ests = [Instance(int(est.obj[e]), est.R_m2c[e].double().numpy(), est.t_m2c[e].double().numpy())
-                        for e in sel.tolist()]
-                panels.append(draw_pose_overlay(batch["image"][b], K, evaluator.renderer, ests, gts))
+        if batch_idx == 0 and self.trainer.is_global_zero and isinstance(self.logger, TensorBoardLogger):
+            panels = [self.pose_overlay(evaluator.renderer, batch, est, b) for b in range(min(take, 4))]
         self._pose_images += take
         self._pose_times.append([est.times.network / take, est.times.correspondences / take,
                                  est.times.fitting / take, take])
@@ -349,19 +330,60 @@ class EposModule(LightningModule):
         (BOP19: GT instances with visib_fract >= 0.1; for image folders: the user's list)."""
         return [[(k, int(c)) for k, c in enumerate(counts.tolist()) if c > 0] for counts in batch["target_counts"]]
 
+    @staticmethod
+    def pose_records(evaluator, batch: dict[str, torch.Tensor], estimates, targets: list[list[tuple[int, int]]]
+                     ) -> list:
+        """BOP19 error records (``eval.ImageRecord``) of the first ``len(targets)`` images of a batch.
+
+        Args:
+            evaluator: a ``Bop19Evaluator`` whose models are the module's objects, in object-index order.
+            batch: the batch (GT poses, visibilities, K at input resolution, depth when VSD is computed).
+            estimates: ``PoseEstimates`` of those images (image indices into the batch).
+            targets: per image, (object index, instance count), as :meth:`batch_targets` gives them.
+        """
+        obj_ids = [m.obj_id for m in evaluator.models]
+        records = []
+        for b in range(len(targets)):
+            valid = batch["gt_valid"][b].cpu()
+            sel = (estimates.image == b).nonzero().flatten()
+            records.append(evaluator.image_record(
+                int(batch["scene_id"][b]), int(batch["im_id"][b]),
+                {obj_ids[k]: c for k, c in targets[b]}, [obj_ids[k] for k in batch["gt_obj"][b][valid].tolist()],
+                batch["gt_R"][b][valid].double().cpu(), batch["gt_t"][b][valid].double().cpu(),
+                batch["gt_visib"][b][valid].double().cpu(), [obj_ids[k] for k in estimates.obj[sel].tolist()],
+                estimates.score[sel].double(), estimates.R_m2c[sel].double(), estimates.t_m2c[sel].double(),
+                batch["K"][b].double().cpu().numpy(),
+                depth_mm=batch["depth_mm"][b].cpu().numpy() if "vsd" in evaluator.error_types else None))
+        return records
+
+    @staticmethod
+    def pose_overlay(renderer, batch: dict[str, torch.Tensor], estimates, b: int) -> torch.Tensor:
+        """(3, H, W) image ``b`` of a batch with the contours of its GT (green) and estimated (red) poses."""
+        from epos_lightning.render.renderer import Instance
+        from epos_lightning.vis import draw_pose_overlay
+
+        valid = batch["gt_valid"][b].cpu()
+        gts = [Instance(int(k), R.double().numpy(), t.double().numpy()) for k, R, t in
+               zip(batch["gt_obj"][b][valid].tolist(), batch["gt_R"][b][valid].cpu(), batch["gt_t"][b][valid].cpu())]
+        sel = (estimates.image == b).nonzero().flatten().tolist()
+        ests = [Instance(int(estimates.obj[e]), estimates.R_m2c[e].double().numpy(),
+                         estimates.t_m2c[e].double().numpy()) for e in sel]
+        return draw_pose_overlay(batch["image"][b], batch["K"][b].double().cpu().numpy(), renderer, ests, gts)
+
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int):
         """Poses of the batch's targets (``PoseEstimates``); with a bare image tensor, the network output."""
         if not isinstance(batch, dict):
             return self(batch)
         return self.pose_estimator()(batch["image"], batch["K"], self.batch_targets(batch))
 
-    def pose_estimator(self):
-        """The inference of the method on this network and these fragments, with the module's settings."""
+    def pose_estimator(self, net=None):
+        """The inference of the method on this network and these fragments, with the module's settings; ``net``
+        replaces the network (e.g. ``inference.oracle.OracleNet``: the same fitting on GT-derived outputs)."""
         from epos_lightning.inference import PoseEstimator
 
         hp = self.hparams
-        return PoseEstimator(self.net, self.fragment_centers_mm, self.fragment_sizes_mm, tau_a=hp.tau_a,
-                             tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
+        return PoseEstimator(self.net if net is None else net, self.fragment_centers_mm, self.fragment_sizes_mm,
+                             tau_a=hp.tau_a, tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
                              max_iterations=hp.fit_max_iterations, use_regression=hp.use_regression)
 
     def _log_panels(self, batch, out: EposSparseOutput, metrics: PixelMetrics, stage: str) -> None:
