@@ -360,7 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest surface displacement of a symmetry, as a fraction of the diameter (default 0.01)")
     p.add_argument("--max-hole-fraction", type=float, default=0.01,
                    help="refuse meshes whose holes exceed this fraction of the surface area (default 0.01)")
-    p.add_argument("--fragment-cache-dir", default=None, help="default OBJ_DIR/fragments")
+    p.add_argument("--fragment-cache-dir", default=None,
+                   help="default OBJ_DIR/fragments, where training finds it (else give the same folder to "
+                        "--data.fragment_cache_dir)")
     return parser
 
 

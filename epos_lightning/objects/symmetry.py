@@ -84,7 +84,7 @@ class SymmetryReport:
 
 
 def _fmt(v) -> str:
-    return "(" + ", ".join(f"{x:+.3f}" for x in np.asarray(v, dtype=float) + 0.0) + ")"
+    return "(" + ", ".join(f"{x:+.3f}" for x in np.round(np.asarray(v, dtype=float), 6) + 0.0) + ")"
 
 
 def _axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
@@ -265,10 +265,9 @@ def _rotation_angle(R1: np.ndarray, R2: np.ndarray) -> float:
 
 
 def _snap(R: np.ndarray) -> np.ndarray:
-    """Round away floating-point dust so 180-degree flips about coordinate axes read as exact sign matrices."""
-    out = np.round(R, 12)
-    out[np.abs(out) < 1e-12] = 0.0
-    return out
+    """Round away floating-point dust (meshes are often stored in float32), so that flips about coordinate axes
+    read as exact sign matrices."""
+    return np.round(R, 9) + 0.0
 
 
 def detect_symmetries(mesh: trimesh.Trimesh, tolerance: float = 0.01, colors: np.ndarray | None | str = "auto",
