@@ -155,3 +155,27 @@ def test_refusals_name_the_file_and_the_reason(tmp_path, capsys):
     assert not (tmp_path / "never").exists()  # nothing written when a file is refused
     with pytest.raises(ValueError, match="--symmetry-tolerance"):
         prepare_objects(tmp_path / "case0", tmp_path / "never", symmetry_tolerance=2.0)
+
+
+def test_textures_become_vertex_colours(tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "tex"
+    folder.mkdir()
+    ball = trimesh.creation.uv_sphere(radius=30.0, count=[16, 16])
+    # Texture: left half red, right half blue; u follows the longitude, so the sphere's two halves get the colours.
+    texture = np.zeros((8, 8, 3), dtype=np.uint8)
+    texture[:, :4] = (230, 20, 20)
+    texture[:, 4:] = (20, 20, 230)
+    lon = np.arctan2(ball.vertices[:, 1], ball.vertices[:, 0])
+    uv = np.stack([np.where(lon >= 0, 0.25, 0.75), np.full(len(lon), 0.5)], axis=1)
+    ball.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture))
+    ball.export(folder / "ball.glb")
+    prepare_objects(folder, tmp_path / "out", num_fragments=8, log=lambda *_: None)
+    (model,) = load_models(tmp_path / "out" / "models")
+    colours = np.asarray(model.mesh.visual.vertex_colors)[:, :3].astype(int)
+    red = (colours[:, 0] > 200) & (colours[:, 2] < 50)
+    blue = (colours[:, 2] > 200) & (colours[:, 0] < 50)
+    assert red.mean() > 0.3 and blue.mean() > 0.3
+    y = model.vertices[:, 1]
+    assert (y[red] >= -1e-6).mean() > 0.9 and (y[blue] <= 1e-6).mean() > 0.9
