@@ -17,6 +17,7 @@ Usage::
 
     python scripts/bench_train.py                       # defaults above, on CUDA if available
     python scripts/bench_train.py --height 240 --width 320 --objects 1 8 --steps 2
+    python scripts/bench_train.py --backbone efficientnet_lite0 --output-stride 8 --skip-demo --demo-config ''
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def run_single(args) -> dict:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     # frozen batch-norm statistics, as in the paper (and needed for a batch of 1)
-    net = EposNet(args.m, args.fragments, backbone=args.backbone, freeze_bn=True).to(device).train()
+    net = EposNet(args.m, args.fragments, backbone=args.backbone, output_stride=args.output_stride or None,
+                  freeze_bn=True).to(device).train()
     opt = torch.optim.SGD(net.parameters(), lr=1e-4, momentum=0.9)
     batch = _batch(args.batch, args.height, args.width, args.m, args.fragments, args.fg_fraction, device)
 
@@ -105,6 +107,7 @@ def run_single(args) -> dict:
 
 def _child(args, **over) -> dict:
     cmd = [sys.executable, __file__, "--single", "--device", args.device, "--backbone", over.get("backbone", args.backbone),
+           "--output-stride", str(over.get("output_stride", args.output_stride)),
            "--fragments", str(over.get("fragments", args.fragments)), "--height", str(over.get("height", args.height)),
            "--width", str(over.get("width", args.width)), "--batch", str(over.get("batch", args.batch)),
            "--steps", str(args.steps), "--fg-fraction", str(args.fg_fraction), "--threads", str(args.threads),
@@ -119,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--backbone", default="mobilenet_v3_large")
+    p.add_argument("--output-stride", type=int, default=0,
+                   help="encoder output stride of the EfficientNet-Lite backbones (8 or 16; 0: the backbone's default)")
     p.add_argument("--objects", type=int, nargs="+", default=[1, 8, 30])
     p.add_argument("--fragments", type=int, default=64)
     p.add_argument("--height", type=int, default=480)
@@ -148,7 +153,8 @@ def main(argv: list[str] | None = None) -> None:
     threads = args.threads or torch.get_num_threads()
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU ({threads} threads)"
     mem = "peak CUDA memory allocated" if args.device.startswith("cuda") else "peak RSS"
-    print(f"# bench_train: {args.backbone}, n={args.fragments}, {args.height}x{args.width}, batch {args.batch}, "
+    stride = f" OS{args.output_stride}" if args.output_stride else ""
+    print(f"# bench_train: {args.backbone}{stride}, n={args.fragments}, {args.height}x{args.width}, batch {args.batch}, "
           f"{device_name}, fg fraction {args.fg_fraction}, median of {args.steps} steps")
     print(f"| m | channels | heads | step time (s) | {mem} (MiB) | step increase (MiB) | head outputs (MiB) |")
     print("|---:|---:|---|---:|---:|---:|---:|")
@@ -162,7 +168,7 @@ def main(argv: list[str] | None = None) -> None:
                       f"| {r['head_mb']:.1f} |")
             sys.stdout.flush()
     if not args.skip_demo:
-        r = _child(args, m=args.demo_objects, mode="gathered", backbone="mobilenet_v3_large",
+        r = _child(args, m=args.demo_objects, mode="gathered", backbone="mobilenet_v3_large", output_stride=0,
                    height=args.demo_height, width=args.demo_width, batch=args.demo_batch)
         if "error" in r:
             print(f"\ndemo training step failed: {r['error']}")
