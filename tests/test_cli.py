@@ -93,6 +93,21 @@ def test_paper_configs_build(tmp_path, lmo_dev, name):
     assert cli.datamodule.image_width == 640 and cli.model.hparams.max_steps == 200000
 
 
+def test_lmo_synth_config_trains_on_meshes_and_validates_on_the_real_images(tmp_path, lmo_dev):
+    pytest.importorskip("timm")
+    cli = run_cli(["-c", str(ROOT / "configs" / "lmo_synth.yaml"), "--data.objects", str(lmo_dev / "models"),
+                   "--data.val_source", str(lmo_dev), "--data.fragment_cache_dir", str(tmp_path),
+                   "--data.num_workers", "0", "--trainer.logger.init_args.save_dir", str(tmp_path / "logs")],
+                  run=False)
+    dm, hp = cli.datamodule, cli.model.hparams
+    assert hp.backbone == "efficientnet_lite0" and hp.backbone_weights == "imagenet" and hp.pose_validation
+    assert dm.obj_ids == [1, 5, 6, 8, 9, 10, 11, 12] and hp.num_objects == 8 and tuple(dm.distance_mm) == (346.0, 1500.0)
+    dm.setup("fit")
+    batch = next(iter(dm.val_dataloader()))  # the real images: no depth, no masks, read as they are
+    assert batch["image"].shape[-2:] == (240, 320) and not bool(batch["has_depth"].any())
+    assert int(batch["gt_valid"].sum()) > 0 and int((batch["obj_label"] > 0).sum()) > 0
+
+
 def test_predict_writes_bop_csv_and_overlays_then_eval(tmp_path):
     from epos_lightning.bop import read_results_csv
     from epos_lightning.data.synthesize import write_bop_dataset
