@@ -6,6 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 TORCH_PINS ?= torch==2.14.1 torchvision==0.29.1
 PYTEST_ARGS ?=
+DEMO_ARGS ?=
 export PYOPENGL_PLATFORM ?= osmesa
 
 .PHONY: all venv gl test demo clean
@@ -16,7 +17,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install $(TORCH_PINS)
-	$(PY) -m pip install -e '.[test]'
+	$(PY) -m pip install -e '.[test,pretrained]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -28,7 +29,7 @@ test: $(STAMP) gl
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 demo: $(STAMP) gl
-	$(PY) scripts/demo.py
+	$(PY) scripts/demo.py $(DEMO_ARGS)
 
 clean:
 	rm -rf $(VENV) outputs

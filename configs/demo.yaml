@@ -1,5 +1,5 @@
-# The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, MobileNetV3-Large
-# DeepLabv3+, CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap); one epoch is the
+# The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ on an
+# ImageNet-pretrained EfficientNet-Lite0 (output stride 16; the weights come with the `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap); one epoch is the
 # whole run (train_samples = max_steps * batch_size), so the progress bar's remaining time is the run's ETA.
 seed_everything: 0
 trainer:
@@ -7,7 +7,7 @@ trainer:
   devices: 1
   max_steps: 600
   max_time: "00:00:20:00"
-  val_check_interval: 200
+  val_check_interval: 300
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   logger:
@@ -30,7 +30,8 @@ trainer:
         save_top_k: 1
         filename: best-{step}
 model:
-  backbone: mobilenet_v3_large
+  backbone: efficientnet_lite0
+  backbone_weights: imagenet
   freeze_bn: false
   optimizer: adam
   lr: 0.001
@@ -46,7 +47,7 @@ data:
   val_source: synthetic
   train_samples: 2400
   val_samples: 16
-  objects_per_image: [2, 5]
-  distance_mm: [300.0, 700.0]
+  objects_per_image: [3, 6]
+  distance_mm: [250.0, 600.0]
   batch_size: 4
   num_workers: 2

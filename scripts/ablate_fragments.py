@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             if not res or res.get("checkpoint") != trained["checkpoint"]:
                 res = demo.predict_and_score(a.config, run / f"results_regression_{regression}", bop_root,
                                              [*run_extra, "--model.use_regression", str(regression).lower()],
-                                             trained)
+                                             trained, names={m.obj_id: m.name for m in procedural_objects()})
                 state[key] = res
                 write_json_atomic(state_path, state)
             ar_sym, ar_other = group_ar(res["scores"])

@@ -40,7 +40,7 @@ METHOD, DATASET, SPLIT = "eposlightning", "procedural", "test"
 
 # The demo's test set: 20 images of 3 to 5 objects (repeats allowed), mutual occlusion, 640x480, Kinect-like K.
 TEST_SET = dict(num_scenes=4, images_per_scene=5, instances_per_image=(3, 5), width=640, height=480,
-                distance_mm=(350.0, 750.0), seed=20261212)
+                distance_mm=(300.0, 600.0), seed=20261212)
 
 
 def settings_digest(*parts) -> str:
@@ -99,14 +99,25 @@ def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
     return done
 
 
-def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[str], trained: dict) -> dict:
+def object_names(dataset: BopDataset, names: dict[int, str] | None = None) -> dict[int, str]:
+    """Row labels of the scores table: the object's name when given, "(symmetric)" when it has symmetries."""
+    names = names or {}
+    out = {}
+    for m in dataset.load_models():
+        label = names.get(m.obj_id, "")
+        out[m.obj_id] = (label + " (symmetric)" if len(m.symmetry_transformations()[0]) > 1 else label).strip()
+    return out
+
+
+def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[str], trained: dict,
+                      dataset_name: str = DATASET, names: dict[int, str] | None = None) -> dict:
     """``epos predict`` on the test set (CSV, per-image JSON, overlays in ``results``), then BOP19 scores of the
     CSV; also the mean correspondences and fitting iterations per (image, object) estimate."""
     args = ["-c", config, *extra, "--trainer.logger=false", f"--trainer.default_root_dir={results}",
             "--data.val_source", str(bop_root),
             "--data.val_split", SPLIT, "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
             f"--trainer.callbacks.out_dir={results}", f"--trainer.callbacks.method={METHOD}",
-            f"--trainer.callbacks.dataset={DATASET}", f"--trainer.callbacks.split={SPLIT}",
+            f"--trainer.callbacks.dataset={dataset_name}", f"--trainer.callbacks.split={SPLIT}",
             "--trainer.callbacks.overlays=20"]
     cli = run_cli(args, run=False)
     n = len(cli.datamodule.predict_dataloader().dataset)
@@ -118,7 +129,7 @@ def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[st
     found = [p for p in predictions if len(p.score)]
     correspondences = float(torch.cat([p.num_correspondences for p in found]).float().mean()) if found else 0.0
     iterations = float(torch.cat([p.iterations for p in found]).float().mean()) if found else 0.0
-    csv = results / result_filename(METHOD, DATASET, SPLIT)
+    csv = results / result_filename(METHOD, dataset_name, SPLIT)
     dataset = BopDataset(bop_root, SPLIT)
     t = time.perf_counter()
     if csv.is_file():
@@ -130,18 +141,16 @@ def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[st
     print(f"[4/4] BOP19 evaluation of {csv.name}: {time.perf_counter() - t:.1f} s")
     record = {"checkpoint": trained["checkpoint"], "csv": str(csv), "overlays": str(csv.with_name(csv.stem + "_overlays.png")),
               "seconds_per_image": per_image, "correspondences_per_estimate": correspondences,
-              "iterations_per_estimate": iterations, "scores": scores.to_dict(), "table": scores.format_table(
-                  {m.obj_id: m.name + (" (symmetric)" if len(m.symmetry_transformations()[0]) > 1 else "")
-                   for m in procedural_objects()})}
+              "iterations_per_estimate": iterations, "scores": scores.to_dict(), "table": scores.format_table(object_names(dataset, names))}
     write_json_atomic(results / f"{csv.stem}_scores.json", record["scores"])
     return record
 
 
-def report(state: dict, out: Path) -> str:
+def report(state: dict, out: Path, title: str = "EPOS demo") -> str:
     tr, res = state["train"], state["results"]
     sp = res["seconds_per_image"]
     speed = f"{tr['images_per_s']:.2f}" if tr.get("images_per_s") else "n/a"
-    lines = ["", "=" * 78, f"EPOS demo: {tr['steps']} training steps in {tr['seconds'] / 60:.1f} min, "
+    lines = ["", "=" * 78, f"{title}: {tr['steps']} training steps in {tr['seconds'] / 60:.1f} min, "
              f"{speed} training images/s", "-" * 78, res["table"], "-" * 78,
              f"seconds per image: network {sp['network']:.3f}, correspondences {sp['correspondences']:.3f}, "
              f"fitting {sp['fitting']:.3f} (total {sum(sp.values()):.3f})", "-" * 78,
@@ -176,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     trained = train(a.config, out, extra, state)
     res = state.get("results")
     if a.reevaluate or not res or res.get("checkpoint") != trained["checkpoint"] or not Path(res["csv"]).is_file():
-        state["results"] = predict_and_score(a.config, out / "results", bop_root, extra, trained)
+        state["results"] = predict_and_score(a.config, out / "results", bop_root, extra, trained,
+                                             names={m.obj_id: m.name for m in procedural_objects()})
         write_json_atomic(state_path, state)
     else:
         print("[3/4] [4/4] reusing the scores of this checkpoint (--reevaluate predicts and scores again)")
