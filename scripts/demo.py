@@ -64,7 +64,8 @@ def make_test_set(root: Path, force: bool) -> bool:
 
 
 def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
-    """``epos fit`` with the demo config (the CLI built with ``run=False``, then ``trainer.fit``); resumes an interrupted run with the same settings."""
+    """``epos fit`` with the demo config (the CLI built with ``run=False``, then ``trainer.fit``); resumes an
+    interrupted run with the same settings from its last checkpoint."""
     digest = settings_digest(Path(config).read_text(), extra)
     done = state.get("train", {})
     if done.get("digest") == digest and Path(done.get("checkpoint", "")).is_file():
@@ -119,6 +120,8 @@ def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[st
             f"--trainer.callbacks.out_dir={results}", f"--trainer.callbacks.method={METHOD}",
             f"--trainer.callbacks.dataset={dataset_name}", f"--trainer.callbacks.split={SPLIT}",
             "--trainer.callbacks.overlays=20"]
+    csv = results / result_filename(METHOD, dataset_name, SPLIT)
+    csv.unlink(missing_ok=True)  # the writer writes no file without estimates; an old one must not be scored
     cli = run_cli(args, run=False)
     n = len(cli.datamodule.predict_dataloader().dataset)
     print(f"[3/4] estimating poses on {n} test images with {trained['checkpoint']}")
@@ -129,7 +132,6 @@ def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[st
     found = [p for p in predictions if len(p.score)]
     correspondences = float(torch.cat([p.num_correspondences for p in found]).float().mean()) if found else 0.0
     iterations = float(torch.cat([p.iterations for p in found]).float().mean()) if found else 0.0
-    csv = results / result_filename(METHOD, dataset_name, SPLIT)
     dataset = BopDataset(bop_root, SPLIT)
     t = time.perf_counter()
     if csv.is_file():

@@ -22,7 +22,7 @@ from epos_lightning.utils import read_json, write_json_atomic
 #: BOP19 step for discretising continuous symmetries.
 MAX_SYM_DISC_STEP = 0.01
 
-_UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
 
 def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
@@ -35,8 +35,8 @@ def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
         FileNotFoundError / ValueError: naming the file, when it is missing, unreadable or has no faces.
     """
     path = Path(path)
-    if units not in _UNIT_TO_MM:
-        raise ValueError(f"units: expected one of {sorted(_UNIT_TO_MM)}, got {units!r}")
+    if units not in UNIT_TO_MM:
+        raise ValueError(f"units: expected one of {sorted(UNIT_TO_MM)}, got {units!r}")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: mesh file not found")
     try:
@@ -50,7 +50,7 @@ def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
     if not np.isfinite(mesh.vertices).all():
         raise ValueError(f"{path}: the mesh has non-finite vertex coordinates")
     if units != "mm":
-        mesh.apply_scale(_UNIT_TO_MM[units])
+        mesh.apply_scale(UNIT_TO_MM[units])
     check_mesh_scale(mesh, str(path))
     return mesh
 
@@ -133,7 +133,7 @@ class ObjectModel:
         return symmetry_transformations(self.info(), max_sym_disc_step)
 
 
-def _rotation_about_axis(angle: float, axis: np.ndarray) -> np.ndarray:
+def rotation_about_axis(angle: float, axis: np.ndarray) -> np.ndarray:
     axis = axis / np.linalg.norm(axis)
     x, y, z = axis
     c, s = math.cos(angle), math.sin(angle)
@@ -165,7 +165,7 @@ def symmetry_transformations(info: dict, max_sym_disc_step: float = MAX_SYM_DISC
         offset = np.asarray(s["offset"], dtype=np.float64)
         steps = int(math.ceil(math.pi / max_sym_disc_step))
         for i in range(steps):
-            R = _rotation_about_axis(i * 2.0 * math.pi / steps, axis)
+            R = rotation_about_axis(i * 2.0 * math.pi / steps, axis)
             cont.append((R, -R @ offset + offset))
     pairs = disc if not cont else [(Rc @ Rd, Rc @ td + tc) for Rd, td in disc for Rc, tc in cont]
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])

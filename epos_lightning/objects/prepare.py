@@ -36,7 +36,7 @@ import trimesh
 
 from epos_lightning.objects.fragments import load_or_compute_fragments
 from epos_lightning.objects.model import (
-    _UNIT_TO_MM,
+    UNIT_TO_MM,
     ObjectModel,
     load_models,
     mesh_diameter,
@@ -178,13 +178,13 @@ def read_mesh_file(path: str | Path, units: str = "mm", max_hole_fraction: float
         ValueError: naming the file and what is wrong with it.
     """
     path = Path(path)
-    if units not in _UNIT_TO_MM:
-        raise ValueError(f"units: expected one of {sorted(_UNIT_TO_MM)}, got {units!r}")
+    if units not in UNIT_TO_MM:
+        raise ValueError(f"units: expected one of {sorted(UNIT_TO_MM)}, got {units!r}")
     geoms = _geometries(path)
     faces = sum(len(g.faces) for g in geoms)
     if faces == 0:
         raise ValueError(f"{path}: the mesh has no faces (a point cloud cannot be rendered)")
-    scale = _UNIT_TO_MM[units]
+    scale = UNIT_TO_MM[units]
     for g in geoms:
         if not np.isfinite(np.asarray(g.vertices)).all():
             raise ValueError(f"{path}: the mesh has non-finite vertex coordinates")
@@ -256,8 +256,8 @@ def prepare_objects(mesh_dir: str | Path, out_dir: str | Path, units: str = "mm"
     Raises:
         ValueError / FileNotFoundError: naming every refused file and the reason; nothing is written then.
     """
-    if units not in _UNIT_TO_MM:
-        raise ValueError(f"--units: expected one of {sorted(_UNIT_TO_MM)}, got {units!r}")
+    if units not in UNIT_TO_MM:
+        raise ValueError(f"--units: expected one of {sorted(UNIT_TO_MM)}, got {units!r}")
     if isinstance(num_fragments, bool) or not isinstance(num_fragments, int) or num_fragments < 1:
         raise ValueError(f"--num-fragments: expected a positive integer, got {num_fragments!r}")
     if not 0.0 < symmetry_tolerance < 0.5:
@@ -352,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "cache; obj_ids follow the sorted file names.")
     p.add_argument("mesh_dir", metavar="MESH_DIR", help="folder of mesh files")
     p.add_argument("--out", required=True, metavar="OBJ_DIR", help="output folder")
-    p.add_argument("--units", default="mm", choices=sorted(_UNIT_TO_MM), help="unit of the mesh files (default mm)")
+    p.add_argument("--units", default="mm", choices=sorted(UNIT_TO_MM), help="unit of the mesh files (default mm)")
     p.add_argument("--num-fragments", type=int, default=64, help="fragments per object to cache (default 64)")
     p.add_argument("--accept-symmetries", action="store_true",
                    help="write the suggested symmetries to models_info.json (they are printed either way)")

@@ -33,7 +33,7 @@ import trimesh
 from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
-from epos_lightning.objects.model import _rotation_about_axis, mesh_diameter
+from epos_lightning.objects.model import rotation_about_axis, mesh_diameter
 
 #: Largest rotation order tried about an axis.
 MAX_ORDER = 12
@@ -328,13 +328,13 @@ def detect_symmetries(mesh: trimesh.Trimesh, tolerance: float = 0.01, colors: np
     continuous: list[tuple[np.ndarray, float]] = []
     for a in axes:
         # Continuous first: all test angles must pass.
-        ok = all(test.passes(_rotation_about_axis(ang, a), tol)[0] for ang in CONTINUOUS_TEST_ANGLES)
+        ok = all(test.passes(rotation_about_axis(ang, a), tol)[0] for ang in CONTINUOUS_TEST_ANGLES)
         if ok:
-            continuous.append((a, max(test.exact_max(_rotation_about_axis(ang, a))
+            continuous.append((a, max(test.exact_max(rotation_about_axis(ang, a))
                                       for ang in CONTINUOUS_TEST_ANGLES[:3])))
             continue
         for k in range(2, MAX_ORDER + 1):  # each passing order is a generator; the closure combines them
-            R = _rotation_about_axis(2 * math.pi / k, a)
+            R = rotation_about_axis(2 * math.pi / k, a)
             if test.passes(R, tol)[0]:
                 accepted.append(R)
     cont_axes = [a for a, _ in continuous]  # distinct already, as the candidate axes are
@@ -353,7 +353,7 @@ def detect_symmetries(mesh: trimesh.Trimesh, tolerance: float = 0.01, colors: np
         else:
             candidates = _search_flip_axes(test, u, v, diameter)
         for axis in candidates:
-            R = _rotation_about_axis(math.pi, axis)
+            R = rotation_about_axis(math.pi, axis)
             if test.passes(R, tol)[0]:
                 accepted.append(R)
                 break
@@ -403,7 +403,7 @@ def _search_flip_axes(test: _SurfaceTest, u: np.ndarray, v: np.ndarray, diameter
         return math.cos(phi) * u + math.sin(phi) * v
 
     def score(phi: float) -> float:
-        return test.mean_nearest(_rotation_about_axis(math.pi, axis(phi)), count)
+        return test.mean_nearest(rotation_about_axis(math.pi, axis(phi)), count)
 
     phis = np.arange(steps) * math.pi / steps
     s = np.array([score(p) for p in phis])
