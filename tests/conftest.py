@@ -47,3 +47,20 @@ def lmo_dev():
     if not (path / "models").is_dir():
         pytest.skip(f"LM-O development subset not found at {path}")
     return path
+
+
+@pytest.fixture(scope="session")
+def load_script():
+    """Import a file of ``scripts/`` as a module: ``load_script("demo")``."""
+    import importlib.util
+    from pathlib import Path
+
+    def load(name: str):
+        path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(f"{name}_script", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load
+

@@ -1,7 +1,6 @@
 """End to end on a tiny budget: ``scripts/demo.py`` writes the test set, trains, predicts, writes the BOP19 CSV,
 overlays and scores, prints the table, and a second run reuses every step."""
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -15,18 +14,10 @@ from epos_lightning.bop.io import read_image
 from epos_lightning.objects.procedural import procedural_objects
 
 pytestmark = pytest.mark.render
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_demo():
-    spec = importlib.util.spec_from_file_location("demo_script", ROOT / "scripts" / "demo.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_demo_end_to_end_then_reuse(tmp_path, monkeypatch, capsys):
-    demo = _load_demo()
+def test_demo_end_to_end_then_reuse(tmp_path, monkeypatch, capsys, load_script):
+    demo = load_script("demo")
     # A smaller test set than the demo's (same code path): 2 images at 160x120.
     monkeypatch.setattr(demo, "TEST_SET", dict(demo.TEST_SET, num_scenes=1, images_per_scene=2, width=160,
                                                height=120, distance_mm=(250.0, 400.0)))

@@ -1,7 +1,6 @@
 """scripts/lmo_synth.py on a tiny budget: trains from the LM-O meshes, predicts on the 20 real images, scores them
 without depth (AR_MSSD and AR_MSPD only, VSD said to need depth) and writes the error breakdown."""
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -9,15 +8,12 @@ from pathlib import Path
 import pytest
 
 pytestmark = pytest.mark.render
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_lmo_synth_tiny_run(tmp_path, lmo_dev, monkeypatch, capsys):
+def test_lmo_synth_tiny_run(tmp_path, lmo_dev, monkeypatch, capsys, load_script):
     pytest.importorskip("timm")
     monkeypatch.setattr(sys, "argv", ["lmo_synth.py"])
-    spec = importlib.util.spec_from_file_location("lmo_synth_script", ROOT / "scripts" / "lmo_synth.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("lmo_synth")
     out = tmp_path / "run"
     assert script.main(["--dataset", str(lmo_dev), "--out", str(out), "--",
                         "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",

@@ -10,7 +10,6 @@ renderer's instance map, pixel counts against a numpy count, and a 10 px shift /
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -360,14 +359,7 @@ def test_network_outputs_equal_the_two_entry_points_and_feed_the_estimator():
 # ------------------------------------------------------------------------------------------- (c) the script
 
 
-def _load_script():
-    spec = importlib.util.spec_from_file_location("error_breakdown", ROOT / "scripts" / "error_breakdown.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_script_end_to_end_on_a_one_step_checkpoint(tmp_path, monkeypatch, capsys):
+def test_script_end_to_end_on_a_one_step_checkpoint(tmp_path, monkeypatch, capsys, load_script):
     from PIL import Image
 
     from epos_lightning.cli import run_cli
@@ -383,7 +375,7 @@ def test_script_end_to_end_on_a_one_step_checkpoint(tmp_path, monkeypatch, capsy
     ckpt = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
     bop = write_bop_dataset(tmp_path / "bop", procedural_objects(), num_scenes=1, images_per_scene=2,
                             instances_per_image=(3, 4), width=128, height=96, distance_mm=(250, 350), seed=3)
-    script = _load_script()
+    script = load_script("error_breakdown")
     out = tmp_path / "breakdown"
     with pytest.raises(SystemExit):
         script.main(["--ckpt", str(tmp_path / "missing.ckpt"), "--dataset", str(bop)])
