@@ -90,6 +90,7 @@ def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
     speed = next((c for c in cli.trainer.callbacks if type(c).__name__ == "TrainingSpeed"), None)
     done = {"digest": digest, "checkpoint": str(last), "log_dir": str(log_dir), "steps": cli.trainer.global_step,
             "seconds": time.perf_counter() - t, "images_per_s": speed.images_per_s if speed else None,
+            "train_images": speed.images if speed else None, "train_seconds": speed.seconds if speed else None,
             "stopped_early": cli.trainer.global_step < steps}
     if done["stopped_early"]:
         print(f"      trainer.max_time reached: stopped after {done['steps']} of {steps} steps")

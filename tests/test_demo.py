@@ -35,7 +35,10 @@ def test_demo_end_to_end_then_reuse(tmp_path, monkeypatch, capsys, load_script):
         assert line in printed, line
     state = json.loads((out / "demo_state.json").read_text())
     ckpt = Path(state["train"]["checkpoint"])
-    assert ckpt.is_file() and state["train"]["steps"] == 3 and state["train"]["images_per_s"] > 0
+    tr = state["train"]
+    assert ckpt.is_file() and tr["steps"] == 3 and tr["train_images"] == 3 * 2  # TrainingSpeed counted every image
+    assert 0 < tr["train_seconds"] < tr["seconds"]  # validation and set-up left out of the training time
+    assert tr["images_per_s"] == pytest.approx(tr["train_images"] / tr["train_seconds"])
     events = EventAccumulator(state["train"]["log_dir"]).Reload()
     assert {"train/loss", "train/images_per_s", "val/loss", "val/ar"} <= set(events.Tags()["scalars"])
 
