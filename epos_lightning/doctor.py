@@ -1,8 +1,9 @@
 """``epos doctor``: a self-check of the set-up, the most common failure of 6D-pose code being the renderer.
 
 It prints the Python, torch and CUDA versions, the OpenGL platform chosen and why, renders a test scene and times
-it, names the GL renderer (so a software rasteriser behind EGL is not mistaken for the GPU), checks the pixel-centre convention on this machine (a rendered silhouette against the kornia projection of
-the same mesh), and ends with a one-line verdict. When rendering cannot work it exits non-zero with the fix.
+it, names the GL renderer (so a software rasteriser behind EGL is not mistaken for the GPU), checks the
+pixel-centre convention on this machine (a rendered silhouette against the kornia projection of the same mesh), and
+ends with a one-line verdict. When rendering cannot work it exits non-zero with the fix.
 """
 
 from __future__ import annotations

@@ -102,3 +102,12 @@ def read_json(path: str | os.PathLike) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: malformed JSON ({e.msg} at line {e.lineno}, column {e.colno})") from e
+
+
+def split_extra_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """A script's own arguments and, after ``--``, the ones it passes on to ``epos``: ``(own, extra)``."""
+    if "--" not in argv:
+        return list(argv), []
+    i = argv.index("--")
+    return list(argv[:i]), list(argv[i + 1:])
+

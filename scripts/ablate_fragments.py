@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # noqa: E402  (scripts/demo.py: the test set, training and scoring steps)
 
 from epos_lightning.objects.procedural import procedural_objects  # noqa: E402
-from epos_lightning.utils import atomic_path, read_json, write_json_atomic  # noqa: E402
+from epos_lightning.utils import atomic_path, read_json, split_extra_args, write_json_atomic  # noqa: E402
 
 
 def group_ar(scores: dict) -> tuple[float | None, float | None]:
@@ -59,7 +59,7 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    own, extra = split_extra_args(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=demo.ROOT / "outputs" / "ablation")
     p.add_argument("--config", default=str(demo.ROOT / "configs" / "demo.yaml"))

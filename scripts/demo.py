@@ -32,8 +32,9 @@ from epos_lightning.bop.results import result_filename
 from epos_lightning.cli import run_cli
 from epos_lightning.data.synthesize import write_bop_dataset
 from epos_lightning.eval import evaluate_bop19
+from epos_lightning.lit.callbacks import BopResultsWriter
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.utils import read_json, write_json_atomic
+from epos_lightning.utils import read_json, split_extra_args, write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 METHOD, DATASET, SPLIT = "eposlightning", "procedural", "test"
@@ -124,10 +125,10 @@ def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[st
     csv = results / result_filename(METHOD, dataset_name, SPLIT)
     csv.unlink(missing_ok=True)  # the writer writes no file without estimates; an old one must not be scored
     cli = run_cli(args, run=False)
-    n = len(cli.datamodule.predict_dataloader().dataset)
-    print(f"[3/4] estimating poses on {n} test images with {trained['checkpoint']}")
+    print(f"[3/4] estimating poses on {bop_root / SPLIT} with {trained['checkpoint']}")
     predictions = cli.trainer.predict(cli.model, datamodule=cli.datamodule, ckpt_path=trained["checkpoint"],
                                       return_predictions=True)
+    n = len(next(c for c in cli.trainer.callbacks if isinstance(c, BopResultsWriter)).images)
     per_image = {part: sum(getattr(p.times, part) for p in predictions) / max(n, 1)
                  for part in ("network", "correspondences", "fitting")}
     found = [p for p in predictions if len(p.score)]
@@ -165,7 +166,7 @@ def report(state: dict, out: Path, title: str = "EPOS demo") -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    own, extra = split_extra_args(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "demo")
     p.add_argument("--config", default=str(ROOT / "configs" / "demo.yaml"))
@@ -178,7 +179,6 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "demo_state.json"
     state = read_json(state_path) if state_path.is_file() else {}
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     bop_root = out / "procedural_bop"
     if make_test_set(bop_root, a.rebuild_test_set):
         state.pop("results", None)

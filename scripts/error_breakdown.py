@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from epos_lightning.bop.io import write_image
 from epos_lightning.cli import run_cli
 from epos_lightning.eval import Bop19Scores, score_records, valid_gt_mask
 from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
@@ -52,7 +53,8 @@ from epos_lightning.eval.diagnostics import (
 )
 from epos_lightning.inference import establish_correspondences
 from epos_lightning.inference.oracle import OracleNet
-from epos_lightning.utils import atomic_path, write_json_atomic, write_text_atomic
+from epos_lightning.utils import split_extra_args, write_json_atomic, write_text_atomic
+from epos_lightning.vis import overlay_grid
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Correct-correspondence counts a target instance is checked against: the estimator's minimum, and more.
@@ -215,7 +217,7 @@ def _json_ready(x):
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    own, extra = split_extra_args(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--ckpt", type=Path, required=True, help="the trained model (a Lightning checkpoint)")
     p.add_argument("--dataset", type=Path, required=True, help="a BOP dataset folder")
@@ -274,12 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         table = format_table(rows, with_depth)
         out = a.out.resolve()
         overlays = out / "error_breakdown_overlays.png"
-        from PIL import Image
-
-        from epos_lightning.vis import overlay_grid
-
-        with atomic_path(overlays) as tmp:
-            Image.fromarray(overlay_grid(acc.panels, columns=4)).save(tmp, format="PNG")
+        write_image(overlays, overlay_grid(acc.panels, columns=4))
     finally:
         evaluator.close()
     hp = module.hparams

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # noqa: E402  (the training and scoring steps)
 import error_breakdown  # noqa: E402
 
-from epos_lightning.utils import read_json, write_json_atomic  # noqa: E402
+from epos_lightning.utils import read_json, split_extra_args, write_json_atomic  # noqa: E402
 
 # The LM-O objects by obj_id (BOP names).
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
@@ -40,7 +40,7 @@ PRESETS = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    own, extra = split_extra_args(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--dataset", type=Path, default=demo.ROOT.parent / "shared" / "datasets" / "lmo_dev",

@@ -109,8 +109,7 @@ class BopResultsWriter(BasePredictionWriter):
         self._renderer = None
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
-        from epos_lightning.render.renderer import Instance
-        from epos_lightning.vis import draw_pose_overlay
+        from epos_lightning.lit.module import EposModule
 
         dm = trainer.datamodule
         obj_ids = dm.obj_ids
@@ -133,13 +132,7 @@ class BopResultsWriter(BasePredictionWriter):
                 from epos_lightning.render.renderer import Renderer
 
                 self._renderer = Renderer([m.mesh for m in dm.models])
-            valid = batch["gt_valid"][b].cpu()
-            gts = [Instance(int(k), R.double().numpy(), t.double().numpy()) for k, R, t in
-                   zip(batch["gt_obj"][b][valid].tolist(), batch["gt_R"][b][valid].cpu(), batch["gt_t"][b][valid].cpu())]
-            ests = [Instance(int(prediction.obj[e]), prediction.R_m2c[e].double().numpy(),
-                             prediction.t_m2c[e].double().numpy()) for e in (prediction.image == b).nonzero().flatten()]
-            self.panels.append(draw_pose_overlay(batch["image"][b], batch["K"][b].double().cpu().numpy(),
-                                                 self._renderer, ests, gts))
+            self.panels.append(EposModule.pose_overlay(self._renderer, batch, prediction, b))
 
     def on_predict_end(self, trainer, pl_module) -> None:
         from epos_lightning.bop.io import write_image
