@@ -53,6 +53,9 @@ class EposModule(LightningModule):
             a fixed one.
         freeze_bn: batch-norm statistics frozen, affine trainable (the paper's setting; see ``EposNet``).
         frozen_stages: backbone stages (0..5) without gradient.
+        separable: depthwise-separable ASPP and decoder convolutions, as the original (``False``: dense ones, the
+            layout of checkpoints written before this option existed).
+        channels_last: channels-last memory format for the network (faster on CPU; same results).
         bn_momentum: momentum of the trainable batch norms' running statistics.
         fragment_sizes: optional (m, n) fragment sizes h in mm (a nested list or a tensor), for the coordinate
             error in mm; stored as the buffer ``fragment_sizes_mm`` (NaN when unknown), not as a hyper-parameter.
@@ -89,6 +92,8 @@ class EposModule(LightningModule):
         output_stride: int | None = None,
         freeze_bn: bool = True,
         frozen_stages: int = 0,
+        separable: bool = True,
+        channels_last: bool = True,
         bn_momentum: float = 0.1,
         fragment_sizes: list[list[float]] | torch.Tensor | None = None,
         fragment_centers: list[list[list[float]]] | torch.Tensor | None = None,
@@ -121,6 +126,7 @@ class EposModule(LightningModule):
         self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
         self.net = EposNet(num_objects, num_fragments, backbone=backbone, weights=backbone_weights,
                            freeze_bn=freeze_bn, frozen_stages=frozen_stages, bn_momentum=bn_momentum,
+                           separable=separable, channels_last=channels_last,
                            output_stride=output_stride)
         if fragment_sizes is None:
             sizes = torch.full((num_objects, num_fragments), float("nan"))
@@ -153,6 +159,9 @@ class EposModule(LightningModule):
                 raise ValueError(f"checkpoint: model.{key} is {saved[key]!r} in the checkpoint but "
                                  f"{self.hparams[key]!r} in this model (a checkpoint of a different object set, "
                                  "fragment count or backbone)")
+        if "separable" not in saved and "backbone" in saved and self.hparams.separable:
+            raise ValueError("checkpoint: it predates the separable ASPP/decoder (model.separable); load it with "
+                             "model.separable=false")
 
     # -- forward ---------------------------------------------------------------------------------------------
     def forward(self, image: torch.Tensor) -> EposSparseOutput:

@@ -100,7 +100,7 @@ def test_weight_decay_groups_and_poly_schedule():
     decay = {id(p) for p in opt.param_groups[0]["params"]}
     assert opt.param_groups[0]["weight_decay"] == 4e-5 and opt.param_groups[1]["weight_decay"] == 0.0
     net = model.net
-    assert id(net.coord_head.weight) in decay and id(net.decoder[0][0].weight) in decay
+    assert id(net.coord_head.weight) in decay and id(net.decoder[0][3].weight) in decay  # pointwise of separable
     assert id(net.coord_head.bias) not in decay and id(net.decoder[0][1].weight) not in decay
     depthwise = next(mod for mod in net.modules() if isinstance(mod, torch.nn.Conv2d) and mod.groups > 1)
     assert id(depthwise.weight) not in decay

@@ -67,9 +67,12 @@ def test_local_weights_file(tmp_path):
     dl = deeplabv3_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=3, aux_loss=False)
     dl_path = tmp_path / "deeplab.pth"
     torch.save(dl.state_dict(), dl_path)
-    net3 = EposNet(2, 4, backbone=MOBILE, weights=dl_path)
+    net3 = EposNet(2, 4, backbone=MOBILE, weights=dl_path, separable=False)
     assert torch.equal(net3.backbone.stages[0][0][0].weight, dl.backbone["0"][0].weight)
     assert torch.equal(net3.aspp.project[0].weight, dl.classifier[0].project[0].weight)
+    assert torch.equal(net3.aspp.convs[1][0].weight, dl.classifier[0].convs[1][0].weight)
+    with pytest.raises(ValueError, match="separable=False"):  # its dense ASPP does not fit the separable one
+        EposNet(2, 4, backbone=MOBILE, weights=dl_path)
     bad = tmp_path / "bad.pth"
     torch.save({"features.0.0.weight": ref.features[0][0].weight}, bad)
     with pytest.raises(ValueError, match="lacks"):
@@ -174,3 +177,22 @@ def test_foreground_index_and_empty_sparse_heads():
     out = net.forward_train(torch.rand(1, 3, 32, 32), torch.zeros(1, 8, 8, dtype=torch.long))
     assert out.frag_logits.shape == (0, 4) and out.frag_coords.shape == (0, 4, 3)
     assert out.frag_logits.requires_grad
+
+
+def test_separable_aspp_and_decoder_and_channels_last():
+    net = EposNet(2, 4, backbone=MOBILE, channels_last=False)
+    for branch in [*net.aspp.convs[1:-1], *net.decoder]:  # atrous branches and decoder: depthwise, then pointwise
+        depthwise, pointwise = branch[0], branch[3]
+        assert depthwise.groups == depthwise.in_channels and depthwise.kernel_size == (3, 3)
+        assert pointwise.kernel_size == (1, 1) and pointwise.out_channels == 256
+    assert [b[0].dilation[0] for b in net.aspp.convs[1:-1]] == list(net.aspp_rates)
+    dense = EposNet(2, 4, backbone=MOBILE, separable=False)
+    assert dense.decoder[0][0].kernel_size == (3, 3) and dense.decoder[0][0].groups == 1
+    # channels-last changes the memory layout only: the same weights give the same outputs
+    fast = EposNet(2, 4, backbone=MOBILE, channels_last=True)
+    fast.load_state_dict(net.state_dict())
+    assert fast.decoder[0][0].weight.is_contiguous(memory_format=torch.channels_last)
+    image = torch.rand(2, 3, 32, 48, dtype=torch.float64)
+    a, b = net.double().eval()(image), fast.double().eval()(image)
+    torch.testing.assert_close(a.obj_logits, b.obj_logits)
+    torch.testing.assert_close(a.frag_coords, b.frag_coords)

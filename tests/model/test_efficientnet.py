@@ -55,7 +55,7 @@ def test_imagenet_weights_classify_a_real_photo(lmo_dev, name, output_stride):
     _weights(name)
     from epos_lightning.model.efficientnet_lite import build_efficientnet_lite, imagenet_weights_path
 
-    net = EposNet(2, 4, backbone=name, weights="imagenet", output_stride=output_stride).eval()
+    net = EposNet(2, 4, backbone=name, weights="imagenet", output_stride=output_stride, channels_last=False).eval()
     # The classifier head (conv_head, bn2, pooling, fc) of the full model, mapped from the same file.
     full = build_efficientnet_lite(name, output_stride, torch.load(imagenet_weights_path(name), weights_only=True))
     full.eval()
