@@ -5,9 +5,9 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 600
+  max_steps: 1000
   max_time: "00:00:20:00"
-  val_check_interval: 300
+  val_check_interval: 500
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   logger:
@@ -45,7 +45,7 @@ data:
   image_height: 240
   train_source: synthetic
   val_source: synthetic
-  train_samples: 2400
+  train_samples: 4000
   val_samples: 16
   objects_per_image: [3, 6]
   distance_mm: [250.0, 600.0]

@@ -3,7 +3,7 @@ without the regressed fragment coordinates (without: the 3D point of a correspon
 
 Each n trains ``configs/demo.yaml`` with ``--data.num_fragments n`` for the same budget (the demo's steps unless
 ``-- --trainer.max_steps N`` says otherwise), in ``OUT/n{n}``, reusing a finished training as ``scripts/demo.py``
-does. Each trained network is then evaluated on the demo's test set twice, with and without regression. Printed
+does; the config's own n reuses the model ``make demo`` trained (``--demo-out``) when its settings are the same. Each trained network is then evaluated on the demo's test set twice, with and without regression. Printed
 (and written to ``OUT/ablation.json`` and ``OUT/ablation.md``): AR and its three parts, AR of the symmetric and of
 the other objects (mean of per-object AR), correspondences per (image, object) estimate, fitting iterations per
 estimate, and seconds per image of the correspondences and the fitting.
@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # noqa: E402  (scripts/demo.py: the test set, training and scoring steps)
@@ -64,18 +65,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=demo.ROOT / "outputs" / "ablation")
     p.add_argument("--config", default=str(demo.ROOT / "configs" / "demo.yaml"))
     p.add_argument("--fragments", type=int, nargs="+", default=[1, 16, 64])
+    p.add_argument("--demo-out", type=Path, default=demo.ROOT / "outputs" / "demo",
+                   help="where make demo left its model (reused for the config's own n)")
     a = p.parse_args(own)
     sys.argv[1:] = []
     out = a.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     bop_root = out / "procedural_bop"
     demo.make_test_set(bop_root, force=False)
+    config_n = yaml.safe_load(Path(a.config).read_text())["data"]["num_fragments"]
+    demo_state_path = a.demo_out / "demo_state.json"
+    demo_trained = read_json(demo_state_path).get("train", {}) if demo_state_path.is_file() else {}
     rows = []
     for n in a.fragments:
         run = out / f"n{n}"
         state_path = run / "demo_state.json"
         state = read_json(state_path) if state_path.is_file() else {}
-        run_extra = [*extra, "--data.num_fragments", str(n)]
+        # The config's own n is the demo's training: no override, so the same settings digest.
+        run_extra = [*extra] if n == config_n else [*extra, "--data.num_fragments", str(n)]
+        if n == config_n and demo_trained.get("digest") == demo.settings_digest(Path(a.config).read_text(), run_extra):
+            state["train"] = demo_trained
         trained = demo.train(a.config, run, run_extra, state)
         for regression in (True, False):
             key = f"results_regression_{regression}"
