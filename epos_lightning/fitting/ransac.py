@@ -88,17 +88,17 @@ def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, 
     """
     B, H = R.shape[:2]
     N = X.shape[1]
-    KR = K.unsqueeze(1) @ R  # (B, H, 3, 3)
-    Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).squeeze(-1)  # (B, H, 3)
-    # One (N, 3) x (3, 3H) product per problem instead of B*H tiny ones.
-    P = (X @ KR.permute(0, 3, 1, 2).reshape(B, 3, H * 3)).view(B, N, H, 3) + Kt.unsqueeze(1)
-    P = P.permute(0, 2, 1, 3)  # (B, H, N, 3) view
-    z = P[..., 2]
+    KR = (K.unsqueeze(1) @ R).reshape(B, H * 3, 3)
+    Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).reshape(B, H * 3, 1)
+    # One (3H, 3) x (3, N) product per problem; the (B, H, 3, N) layout keeps each coordinate row contiguous in N
+    # for the element-wise steps below (2-3x faster on CPU than the point-major layout).
+    P = torch.baddbmm(Kt, KR, X.transpose(1, 2)).view(B, H, 3, N)
+    z = P[:, :, 2]
     front = z > 1e-6
-    zs = torch.where(front, z, torch.ones_like(z))
-    du = P[..., 0] / zs - u[..., 0].unsqueeze(1)
-    dv = P[..., 1] / zs - u[..., 1].unsqueeze(1)
-    e2 = du * du + dv * dv
+    iz = z.clamp_min(1e-6).reciprocal_()
+    du = torch.addcmul(-u[..., 0].unsqueeze(1), P[:, :, 0], iz)
+    dv = torch.addcmul(-u[..., 1].unsqueeze(1), P[:, :, 1], iz)
+    e2 = du.mul_(du).addcmul_(dv, dv)
     # Inputs are sanitised and poses finite, so e2 is finite wherever the point is in front of the camera.
     return e2.masked_fill_(~front, float("inf"))
 
