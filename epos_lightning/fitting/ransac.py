@@ -27,6 +27,7 @@ well-supported instance above a poorly supported one.
 
 from __future__ import annotations
 
+import math
 from typing import Literal, NamedTuple
 
 import torch
@@ -157,6 +158,7 @@ def fit_poses(
     max_iterations: int = 400,
     tau_q: float = 0.5,
     min_iterations: int = 0,
+    confidence: float | None = None,
     tau_t_px2: float = 100.0,
     tau_d: float = 20.0,
     min_inliers: int = 6,
@@ -195,6 +197,10 @@ def fit_poses(
         max_iterations: tau_i, sampled triplets per instance (degenerate samples count).
         tau_q: early stop once the best hypothesis has q >= tau_q (q over the still unexplained pixels).
         min_iterations: the early stop is not tested before this many iterations.
+        confidence: if given (e.g. 0.99), also stop a problem adaptively as RANSAC does, once its iterations reach
+            ``log(1 - confidence) / log(1 - w^3)``, w the share of valid correspondences within the threshold of
+            the best pose so far (checked after every chunk). ``None`` (the authors' setting, GC-RANSAC with
+            confidence 1): only ``tau_q`` and ``max_iterations`` end the search.
         tau_t_px2: minimum 2D triangle area of a sample (px^2).
         tau_d: radius of the 5D neighbourhood graph ([u, v] px and 0.1 * xyz mm) of the spatial-coherence LO.
         min_inliers: minimum inlier pixels of an accepted instance.
@@ -254,6 +260,8 @@ def fit_poses(
         raise ValueError(f"sampler: expected 'prosac' or 'uniform', got {sampler!r}")
     if local_optimization not in ("none", "lsq", "graph"):
         raise ValueError(f"local_optimization: expected 'none', 'lsq' or 'graph', got {local_optimization!r}")
+    if confidence is not None and not 0 < confidence < 1:
+        raise ValueError(f"confidence: expected None or a value in (0, 1), got {confidence!r}")
     if tau_r_px <= 0 or truncation <= 0:
         raise ValueError(f"tau_r_px/truncation: expected > 0, got {tau_r_px}/{truncation}")
 
@@ -304,7 +312,8 @@ def fit_poses(
         idx = todo.nonzero().squeeze(1)
         sub = _subset_problems(probs, idx, conf, active_valid)
         state = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q,
-                                        min_iterations=min_iterations, tau_t_px2=tau_t_px2,
+                                        min_iterations=min_iterations, confidence=confidence,
+                                        tau_t_px2=tau_t_px2,
                                         tau_d=tau_d, max_iterations=max_iterations, sampler=sampler,
                                         prosac_start_fraction=prosac_start_fraction,
                                         prosac_blend_fraction=prosac_blend_fraction,
@@ -503,6 +512,7 @@ def _coherent_inliers(p: _Problems, valid: torch.Tensor, e2: torch.Tensor, w: to
 
 
 def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: float, min_iterations: int,
+                     confidence: float | None,
                      tau_t_px2: float,
                      tau_d: float, max_iterations: int, sampler: str, prosac_start_fraction: float,
                      prosac_blend_fraction: float, chunk_iterations: int, candidates_per_chunk: int,
@@ -517,6 +527,8 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
     q_best = torch.zeros(B, dtype=dtype, device=device)
     iters = torch.zeros(B, dtype=torch.long, device=device)
     running = torch.ones(B, dtype=torch.bool, device=device)
+    w_best = torch.zeros(B, dtype=dtype, device=device)  # inlier share of the best pose (adaptive termination)
+    n_valid = valid.sum(1).clamp_min(1).to(dtype)
     graph_w = spatial_coherence_weight if local_optimization == "graph" else None
     start = 0
     chunk = chunk_iterations
@@ -552,9 +564,12 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         qc = pose_quality(e2, sp.pixels, tau, sv)
         qc = torch.where(okc, qc, torch.full_like(qc, -1.0))
         qmax, am = qc.max(1)
-        Rn = Rc[torch.arange(len(ridx), device=device), am]
-        tn = tc[torch.arange(len(ridx), device=device), am]
+        rows = torch.arange(len(ridx), device=device)
+        Rn, tn = Rc[rows, am], tc[rows, am]
         improved = qmax > q_best[ridx]
+        if confidence is not None:
+            share = ((e2[rows, am] < tau * tau) & sv).sum(1).to(dtype) / n_valid[ridx]
+            w_best[ridx] = torch.where(improved, share, w_best[ridx])
         Rr = torch.where(improved[:, None, None], Rn, R_best[ridx])
         tr = torch.where(improved[:, None], tn, t_best[ridx])
         qr = torch.where(improved, qmax, q_best[ridx])
@@ -567,7 +582,12 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         R_best[ridx], t_best[ridx], q_best[ridx] = Rr, tr, qr
         iters[ridx] += n
         start += n
-        running = running & ((q_best < tau_q) | (start < min_iterations))
+        done = q_best >= tau_q
+        if confidence is not None:
+            # RANSAC's iteration count for a sample of three: log(1 - confidence) / log(1 - w^3).
+            miss = (1 - w_best.clamp(0, 1) ** 3).clamp(1e-12, 1 - 1e-12)
+            done |= start >= math.log(1 - confidence) / torch.log(miss)
+        running = running & (~done | (start < min_iterations))
 
     # Final EPnP + LM refinement of the best hypothesis on its inliers.
     has = q_best > 0

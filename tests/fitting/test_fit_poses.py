@@ -118,6 +118,22 @@ def test_two_instances_and_scores(sampler):
         assert res.score[0, 2] < res.score[0, :2].min()
 
 
+def test_adaptive_termination_follows_the_inlier_share():
+    """With ``confidence`` the search stops once RANSAC's count log(1 - c) / log(1 - w^3) is reached: after the first
+    chunk (64 samples) at 90 % inliers (count ~4), never at ~10 % (count ~4600 > 400). tau_q = 1 is never reached,
+    so without ``confidence`` both run all 400 samples."""
+    rng = np.random.default_rng(13)
+    probs = [make_problem(rng, outlier_frac=0.1, n_alt=1), make_problem(rng, outlier_frac=0.8, n_alt=2)]
+    (u, X, c, pix, K), v = _batch(probs, torch.float64, "cpu")
+    plain = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, tau_q=1.0)
+    adaptive = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, tau_q=1.0, confidence=0.99)
+    assert plain.iterations[:, 0].tolist() == [400, 400]
+    assert adaptive.iterations[:, 0].tolist() == [64, 400]
+    assert adaptive.found[0, 0] and _rot_err_deg(adaptive.R_m2c[0, 0].numpy(), probs[0][4][0][0]) < 1.0
+    with pytest.raises(ValueError, match="confidence"):
+        fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, confidence=1.0)
+
+
 def test_deterministic_for_seed():
     rng = np.random.default_rng(12)
     (u, X, c, pix, K), v = _batch([make_problem(rng, outlier_frac=0.7)], torch.float32, "cpu")
