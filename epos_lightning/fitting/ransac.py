@@ -416,20 +416,28 @@ def _hypotheses(p: _Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2:
     return sol.R_m2c.reshape(B, 4 * n, 3, 3), sol.t_m2c.reshape(B, 4 * n, 3), ok.reshape(B, 4 * n)
 
 
-def _lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
-                   w: torch.Tensor, rkey: torch.Tensor, iterations: int, max_points: int | None):
-    """LM on the correspondences with w > 0 only, gathered densely (at most ``max_points`` per pose, picked by the
-    fixed random keys), so the cost follows the inlier count instead of the padded N.
+def _gather_inliers(u: torch.Tensor, X: torch.Tensor, w: torch.Tensor, rkey: torch.Tensor, max_points: int | None):
+    """The correspondences with w > 0 gathered densely (at most ``max_points`` per pose, picked by the fixed random
+    keys), so that the cost of a solver follows the inlier count instead of the padded N; padding gets weight 0.
 
-    Shape: R (B, 3, 3), t (B, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3), w (B, N), rkey (B, N)
+    Shape: u (B, N, 2), X (B, N, 3), w (B, N), rkey (B, N) -> (B, n, 2), (B, n, 3), (B, n)
     """
     n = int((w > 0).sum(1).max().item()) if w.numel() else 0
     if max_points is not None:
         n = min(n, max_points)
     n = max(n, 1)
     order = torch.where(w > 0, rkey, rkey + 2.0).topk(n, dim=1, largest=False).indices
-    lm = refine_pose_lm(R, t, _take(u, order), _take(X, order), K, weights=torch.gather(w, 1, order),
-                        iterations=iterations)
+    return _take(u, order), _take(X, order), torch.gather(w, 1, order)
+
+
+def _lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
+                   w: torch.Tensor, rkey: torch.Tensor, iterations: int, max_points: int | None):
+    """LM on the correspondences with w > 0 only (see :func:`_gather_inliers`).
+
+    Shape: R (B, 3, 3), t (B, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3), w (B, N), rkey (B, N)
+    """
+    ug, Xg, wg = _gather_inliers(u, X, w, rkey, max_points)
+    lm = refine_pose_lm(R, t, ug, Xg, K, weights=wg, iterations=iterations)
     return lm.R_m2c, lm.t_m2c
 
 
@@ -462,7 +470,8 @@ def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                 break
         enough = w.sum(1) >= 6
         if use_epnp and r == 0:
-            ep = solve_epnp(sp.u, sp.X, sp.K, weights=w)
+            ug, Xg, wg = _gather_inliers(sp.u, sp.X, w, sp.rkey, max_points)
+            ep = solve_epnp(ug, Xg, sp.K, weights=wg)
             e2e = _errors(ep.R_m2c.unsqueeze(1), ep.t_m2c.unsqueeze(1), sp.u, sp.X, sp.K)
             qe = pose_quality(e2e, sp.pixels, tau, sv)[:, 0]
             take = ep.valid & enough & (qe > qb[act])
