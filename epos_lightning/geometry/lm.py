@@ -150,14 +150,11 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         b1, b2 = fy * iz, -fy * y * iz * iz
         q = X - t.unsqueeze(-2)
         q0, q1, q2 = q.unbind(-1)
-        Ju = torch.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0, a0, a1, a2], -1)
+        Ju = torch.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0, a0, a1, a2], -1)  # (*, N, 6)
         Jv = torch.stack([q1 * b2 - q2 * b1, -q0 * b2, q0 * b1, torch.zeros_like(b1), b1, b2], -1)
-        J = torch.cat([Ju, Jv], -2)  # (*, 2N, 6)
-        rr = torch.cat([r[..., 0], r[..., 1]], -1)  # (*, 2N)
-        ww = torch.cat([w, w], -1)
-        Jw = J * ww.unsqueeze(-1)
-        H = Jw.transpose(-1, -2) @ J
-        g = (Jw.transpose(-1, -2) @ rr.unsqueeze(-1)).squeeze(-1)
+        Juw, Jvw = Ju * w.unsqueeze(-1), Jv * w.unsqueeze(-1)
+        H = Juw.transpose(-1, -2) @ Ju + Jvw.transpose(-1, -2) @ Jv
+        g = (Juw.transpose(-1, -2) @ r[..., 0:1] + Jvw.transpose(-1, -2) @ r[..., 1:2]).squeeze(-1)
         diag = torch.diagonal(H, dim1=-2, dim2=-1)
         # Marquardt's scaling (damping proportional to each diagonal entry): rotation and translation entries of
         # H differ by orders of magnitude, so an isotropic damping would stall the translation.
