@@ -122,39 +122,51 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
     p2 = torch.nan_to_num(points_2d)
     p3 = torch.nan_to_num(points_3d)
 
-    def robust_weights(r):
+    # Component-major layout: points (*, 3, N), pixels u and v (*, N), so each coordinate is a contiguous row.
+    p3T = p3.transpose(-1, -2).contiguous()
+    pu, pv = p2[..., 0].contiguous(), p2[..., 1].contiguous()
+    fx, fy, s = K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 1, None]
+    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
+
+    def residuals(R, t):
+        P = R @ p3T + t.unsqueeze(-1)  # (*, 3, N) camera points
+        z = P[..., 2, :]
+        iz = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9)).reciprocal()
+        ru = (fx * P[..., 0, :] + s * P[..., 1, :]) * iz + cx - pu
+        rv = fy * P[..., 1, :] * iz + cy - pv
+        return ru, rv, P, iz
+
+    def robust_weights(ru, rv):
         if huber_px is None:
             return w0
-        n = r.norm(dim=-1)
+        n = (ru * ru + rv * rv).sqrt()
         return w0 * torch.where(n <= huber_px, torch.ones_like(n), huber_px / n.clamp_min(1e-12))
 
-    def cost_of(r, w):
-        e2 = r.pow(2).sum(-1)
+    def cost_of(ru, rv):
+        e2 = ru * ru + rv * rv
         if huber_px is None:
             return (w0 * e2).sum(-1)
         n = e2.sqrt()
         rho = torch.where(n <= huber_px, e2, 2 * huber_px * n - huber_px ** 2)
         return (w0 * rho).sum(-1)
 
-    r, X, z = _residuals(R, t, p2, p3, K)
-    cost = cost_of(r, w0)
+    ru, rv, P, iz = residuals(R, t)
+    cost = cost_of(ru, rv)
     lam = torch.full(cost.shape, damping, dtype=dtype, device=R.device)
-    fx, fy, s = K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 1, None]
     for _ in range(iterations):
-        w = robust_weights(r)
-        x, y = X[..., 0], X[..., 1]
-        iz = 1.0 / z
+        w = robust_weights(ru, rv)
+        x, y = P[..., 0, :], P[..., 1, :]
         # Rows a (for u) and b (for v) of d(u, v)/dP for the pinhole model, P = R x + t the camera point; with
         # q = R x, dP/dw = -[q]x, so the rotation part of a row c is q x c, the translation part is c itself.
         a0, a1, a2 = fx * iz, s * iz, -(fx * x + s * y) * iz * iz
         b1, b2 = fy * iz, -fy * y * iz * iz
-        q = X - t.unsqueeze(-2)
-        q0, q1, q2 = q.unbind(-1)
-        Ju = torch.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0, a0, a1, a2], -1)  # (*, N, 6)
-        Jv = torch.stack([q1 * b2 - q2 * b1, -q0 * b2, q0 * b1, torch.zeros_like(b1), b1, b2], -1)
-        Juw, Jvw = Ju * w.unsqueeze(-1), Jv * w.unsqueeze(-1)
-        H = Juw.transpose(-1, -2) @ Ju + Jvw.transpose(-1, -2) @ Jv
-        g = (Juw.transpose(-1, -2) @ r[..., 0:1] + Jvw.transpose(-1, -2) @ r[..., 1:2]).squeeze(-1)
+        q = P - t.unsqueeze(-1)
+        q0, q1, q2 = q[..., 0, :], q[..., 1, :], q[..., 2, :]
+        Ju = torch.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0, a0, a1, a2], -2)  # (*, 6, N)
+        Jv = torch.stack([q1 * b2 - q2 * b1, -q0 * b2, q0 * b1, torch.zeros_like(b1), b1, b2], -2)
+        Juw, Jvw = Ju * w.unsqueeze(-2), Jv * w.unsqueeze(-2)
+        H = Juw @ Ju.transpose(-1, -2) + Jvw @ Jv.transpose(-1, -2)
+        g = (Juw @ ru.unsqueeze(-1) + Jvw @ rv.unsqueeze(-1)).squeeze(-1)
         diag = torch.diagonal(H, dim1=-2, dim2=-1)
         # Marquardt's scaling (damping proportional to each diagonal entry): rotation and translation entries of
         # H differ by orders of magnitude, so an isotropic damping would stall the translation.
@@ -163,21 +175,18 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
         Rn = rodrigues(delta[..., :3]) @ R
         tn = t + delta[..., 3:]
-        rn, Xn, zn = _residuals(Rn, tn, p2, p3, K)
-        cn = cost_of(rn, w0)
+        run, rvn, Pn, izn = residuals(Rn, tn)
+        cn = cost_of(run, rvn)
         better = (cn < cost) & torch.isfinite(cn)
-        # Converged everywhere (no pose gains more than a relative 1e-9): further iterations change nothing.
-        if not bool((better & (cost - cn > 1e-9 * cost)).any()):
-            lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e9)
-            R = torch.where(better[..., None, None], Rn, R)
-            t = torch.where(better[..., None], tn, t)
-            cost = torch.where(better, cn, cost)
-            break
         R = torch.where(better[..., None, None], Rn, R)
         t = torch.where(better[..., None], tn, t)
-        r = torch.where(better[..., None, None], rn, r)
-        X = torch.where(better[..., None, None], Xn, X)
-        z = torch.where(better[..., None], zn, z)
-        cost = torch.where(better, cn, cost)
         lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e9)
+        # Converged everywhere (no pose gains more than a relative 1e-9): further iterations change nothing.
+        if not bool((better & (cost - cn > 1e-9 * cost)).any()):
+            cost = torch.where(better, cn, cost)
+            break
+        cost = torch.where(better, cn, cost)
+        b = better.unsqueeze(-1)
+        ru, rv, iz = torch.where(b, run, ru), torch.where(b, rvn, rv), torch.where(b, izn, iz)
+        P = torch.where(b.unsqueeze(-1), Pn, P)
     return RefinedPose(R, t, cost)
