@@ -303,8 +303,9 @@ def main():
     ap.add_argument("--fresh", type=int, default=100, help="number of freshly generated problems (0: none)")
     ap.add_argument("--fresh-seed", type=int, default=123)
     ap.add_argument("--methods", default="ours,poselib,cv_p3p,cv_usac")
-    ap.add_argument("--ours-variants", default="none,lsq",
-                    help="comma list of LO[/SAMPLER] for ours, e.g. lsq,none,graph,lsq/prosac")
+    ap.add_argument("--ours-variants", default="none,none/uniform/0.99,lsq",
+                    help="comma list of LO[/SAMPLER[/CONFIDENCE]] for ours, e.g. lsq,none,graph,lsq/prosac,"
+                         "none/uniform/0.99 (adaptive termination)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = ap.parse_args()
     if args.threads:
@@ -328,11 +329,13 @@ def main():
             devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
             for dev in devices:
                 for variant in args.ours_variants.split(","):
-                    lo, _, sampler = variant.partition("/")
-                    kw = dict(local_optimization=lo, sampler=sampler or "uniform")
+                    lo, sampler, conf = (variant.split("/") + ["", ""])[:3]
+                    kw = dict(local_optimization=lo, sampler=sampler or "uniform",
+                              confidence=float(conf) if conf else None)
                     run_ours(ps, device=dev, **kw)  # warm-up (allocator, kernels)
                     ests, total, cpu = run_ours(ps, device=dev, **kw)
-                    rows.append((f"ours_{lo}_{kw['sampler']}_{dev}", evaluate(ps, ests), float("nan"), total, cpu))
+                    name = f"ours_{lo}_{kw['sampler']}" + (f"_conf{conf}" if conf else "") + f"_{dev}"
+                    rows.append((name, evaluate(ps, ests), float("nan"), total, cpu))
         ref = next((r for r in rows if r[0] == "poselib_400"), None)
         print(f"\n## {ps.name}: {len(ps.corr)} problems, {sum(len(g[0]) for g in ps.gt)} GT instances, "
               f"torch threads {torch.get_num_threads()}")

@@ -99,7 +99,7 @@ def _null_vector(D, tiny: float):
     """Unit null vector of (nearly) rank-2 symmetric matrices: the largest cross product of two rows."""
     m00, m01, m02, m11, m12, m22 = D
     r0, r1, r2 = (m00, m01, m02), (m01, m11, m12), (m02, m12, m22)
-    best, nbest = _vcross(r0, r1), None
+    best = _vcross(r0, r1)
     nbest = _vnorm(best)
     for cand in (_vcross(r0, r2), _vcross(r1, r2)):
         n = _vnorm(cand)
