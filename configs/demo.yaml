@@ -1,6 +1,8 @@
-# The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ on an
-# ImageNet-pretrained EfficientNet-Lite0 (output stride 16; the weights come with the `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap); one epoch is the
-# whole run (train_samples = max_steps * batch_size), so the progress bar's remaining time is the run's ETA.
+# The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ (separable
+# ASPP and decoder) on an ImageNet-pretrained EfficientNet-Lite0 (output stride 16; the weights come with the
+# `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap: on a slow
+# day it stops before max_steps); one epoch is the whole run (train_samples = max_steps * batch_size), so the
+# progress bar's remaining time is the run's ETA.
 seed_everything: 0
 trainer:
   accelerator: cpu
