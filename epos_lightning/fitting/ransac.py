@@ -200,7 +200,8 @@ def fit_poses(
         confidence: if given (e.g. 0.99), also stop a problem adaptively as RANSAC does, once its iterations reach
             ``log(1 - confidence) / log(1 - w^3)``, w the share of valid correspondences within the threshold of
             the best pose so far (checked after every chunk). ``None`` (the authors' setting, GC-RANSAC with
-            confidence 1): only ``tau_q`` and ``max_iterations`` end the search.
+            confidence 1): only ``tau_q`` and ``max_iterations`` end the search. 0.99 made no difference on
+            ``scripts/bench_fitting.py``: the quality stop already ends the easy problems after the first chunk.
         tau_t_px2: minimum 2D triangle area of a sample (px^2).
         tau_d: radius of the 5D neighbourhood graph ([u, v] px and 0.1 * xyz mm) of the spatial-coherence LO.
         min_inliers: minimum inlier pixels of an accepted instance.

@@ -5,7 +5,8 @@ hold our small Rodrigues map to, which is written out here because it runs once 
 dispatch cost of its many small ops dominated on CPU). Each pose of a batch is
 refined on its own weighted correspondences (weight 0 masks a correspondence out), with a left-multiplied
 rotation increment ``R <- exp([w]x) R``, ``t <- t + dt``, the damping adapted per pose (a step is kept only when it
-lowers that pose's cost), optionally with Huber weights re-computed at every iteration (IRLS).
+lowers that pose's cost), optionally with Huber weights re-computed at every iteration (IRLS). The loop works on
+component-major points (*, 3, N), so every coordinate is a contiguous row (1.7x faster on CPU than (*, N, 3)).
 """
 
 from __future__ import annotations
