@@ -110,4 +110,3 @@ def split_extra_args(argv: list[str]) -> tuple[list[str], list[str]]:
         return list(argv), []
     i = argv.index("--")
     return list(argv[:i]), list(argv[i + 1:])
-

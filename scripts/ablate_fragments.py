@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     bop_root = out / "procedural_bop"
     demo.make_test_set(bop_root, force=False)
-    config_n = yaml.safe_load(Path(a.config).read_text())["data"]["num_fragments"]
+    config_text = Path(a.config).read_text()
+    config_n = yaml.safe_load(config_text)["data"]["num_fragments"]
     demo_state_path = a.demo_out / "demo_state.json"
     demo_trained = read_json(demo_state_path).get("train", {}) if demo_state_path.is_file() else {}
     rows = []
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         state = read_json(state_path) if state_path.is_file() else {}
         # The config's own n is the demo's training: no override, so the same settings digest.
         run_extra = [*extra] if n == config_n else [*extra, "--data.num_fragments", str(n)]
-        if n == config_n and demo_trained.get("digest") == demo.settings_digest(Path(a.config).read_text(), run_extra):
+        if n == config_n and demo_trained.get("digest") == demo.settings_digest(config_text, run_extra):
             state["train"] = demo_trained
         trained = demo.train(a.config, run, run_extra, state)
         for regression in (True, False):

@@ -143,9 +143,11 @@ def predict_and_score(config: str, results: Path, bop_root: Path, extra: list[st
         estimates = []
     scores = evaluate_bop19(dataset, estimates)
     print(f"[4/4] BOP19 evaluation of {csv.name}: {time.perf_counter() - t:.1f} s")
-    record = {"checkpoint": trained["checkpoint"], "csv": str(csv), "overlays": str(csv.with_name(csv.stem + "_overlays.png")),
+    record = {"checkpoint": trained["checkpoint"], "csv": str(csv),
+              "overlays": str(csv.with_name(csv.stem + "_overlays.png")),
               "seconds_per_image": per_image, "correspondences_per_estimate": correspondences,
-              "iterations_per_estimate": iterations, "scores": scores.to_dict(), "table": scores.format_table(object_names(dataset, names))}
+              "iterations_per_estimate": iterations, "scores": scores.to_dict(),
+              "table": scores.format_table(object_names(dataset, names))}
     write_json_atomic(results / f"{csv.stem}_scores.json", record["scores"])
     return record
 

@@ -63,4 +63,3 @@ def load_script():
         return module
 
     return load
-

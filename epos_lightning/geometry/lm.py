@@ -70,16 +70,24 @@ def rodrigues(w: torch.Tensor) -> torch.Tensor:
     return eye + a.unsqueeze(-1) * W + b.unsqueeze(-1) * (W @ W)
 
 
-def _residuals(R, t, points_2d, points_3d, K):
-    X = points_3d @ R.transpose(-1, -2) + t.unsqueeze(-2)
-    z = X[..., 2]
-    zs = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9))
-    fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
-    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
-    s = K[..., 0, 1, None]
-    u = fx * X[..., 0] / zs + s * X[..., 1] / zs + cx
-    v = fy * X[..., 1] / zs + cy
-    return torch.stack([u, v], -1) - points_2d, X, zs
+def _residuals(R, t, p3T, pu, pv, K):
+    """Reprojection residuals in the component-major layout: points p3T (*, 3, N), pixels pu, pv (*, N).
+
+    Returns the residual rows ru, rv (*, N), the camera points P (*, 3, N) and 1/z (*, N) (z floored at 1e-9 in
+    magnitude).
+    """
+    P = R @ p3T + t.unsqueeze(-1)
+    z = P[..., 2, :]
+    iz = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9)).reciprocal()
+    fx, fy, s = K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 1, None]
+    ru = (fx * P[..., 0, :] + s * P[..., 1, :]) * iz + K[..., 0, 2, None] - pu
+    rv = fy * P[..., 1, :] * iz + K[..., 1, 2, None] - pv
+    return ru, rv, P, iz
+
+
+def _component_major(points_2d, points_3d):
+    """(*, 3, N) points and contiguous u, v rows (*, N) of point-major inputs."""
+    return points_3d.transpose(-1, -2).contiguous(), points_2d[..., 0].contiguous(), points_2d[..., 1].contiguous()
 
 
 def reprojection_errors(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Tensor, points_3d: torch.Tensor,
@@ -89,9 +97,9 @@ def reprojection_errors(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: tor
     Shape:
         - R_m2c: (*, 3, 3), t_m2c: (*, 3), points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3) -> (*, N)
     """
-    r, X, _ = _residuals(R_m2c, t_m2c, points_2d, points_3d, K)
-    e2 = r.pow(2).sum(-1)
-    return torch.where(X[..., 2] > 0, e2, torch.full_like(e2, float("inf")))
+    ru, rv, P, _ = _residuals(R_m2c, t_m2c, *_component_major(points_2d, points_3d), K)
+    e2 = ru * ru + rv * rv
+    return torch.where(P[..., 2, :] > 0, e2, torch.full_like(e2, float("inf")))
 
 
 def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Tensor, points_3d: torch.Tensor,
@@ -124,18 +132,11 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
     p3 = torch.nan_to_num(points_3d)
 
     # Component-major layout: points (*, 3, N), pixels u and v (*, N), so each coordinate is a contiguous row.
-    p3T = p3.transpose(-1, -2).contiguous()
-    pu, pv = p2[..., 0].contiguous(), p2[..., 1].contiguous()
+    p3T, pu, pv = _component_major(p2, p3)
     fx, fy, s = K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 1, None]
-    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
 
     def residuals(R, t):
-        P = R @ p3T + t.unsqueeze(-1)  # (*, 3, N) camera points
-        z = P[..., 2, :]
-        iz = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9)).reciprocal()
-        ru = (fx * P[..., 0, :] + s * P[..., 1, :]) * iz + cx - pu
-        rv = fy * P[..., 1, :] * iz + cy - pv
-        return ru, rv, P, iz
+        return _residuals(R, t, p3T, pu, pv, K)
 
     def robust_weights(ru, rv):
         if huber_px is None:
