@@ -27,6 +27,7 @@ well-supported instance above a poorly supported one.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal, NamedTuple
 
@@ -69,8 +70,6 @@ class _Problems(NamedTuple):
     order: torch.Tensor  # (B, N) correspondence indices by decreasing confidence, valid first
     pixels: PixelIndex
     subset: torch.Tensor  # (B, M) correspondence indices for the pre-scoring
-    subset_valid: torch.Tensor  # (B, M)
-    X5: torch.Tensor  # (B, N, 5) neighbourhood descriptors
     rkey: torch.Tensor  # (B, N) fixed random keys in [0, 1) that pick LM subsets deterministically
 
 
@@ -122,12 +121,14 @@ def _count_inlier_pixels(w: torch.Tensor, pixels: PixelIndex) -> torch.Tensor:
     return out[..., :-1].sum(-1).round().long()
 
 
-def _neighbour_lists(X5: torch.Tensor, valid: torch.Tensor, candidates: torch.Tensor, radius: float, k: int):
-    """Up to ``k`` neighbours within ``radius`` of each candidate correspondence (5D descriptors).
+def _neighbour_lists(u: torch.Tensor, X: torch.Tensor, valid: torch.Tensor, candidates: torch.Tensor, radius: float,
+                     k: int):
+    """Up to ``k`` neighbours within ``radius`` of each candidate correspondence in the 5D descriptor space
+    ``[u, v, 0.1 x, 0.1 y, 0.1 z]``.
 
-    Shape: X5 (B, N, 5), valid (B, N), candidates (B, C) indices -> idx (B, C, k), mask (B, C, k)
+    Shape: u (B, N, 2), X (B, N, 3), valid (B, N), candidates (B, C) indices -> idx (B, C, k), mask (B, C, k)
     """
-    Xc = _take(X5, candidates)  # (B, C, 5)
+    Xc = torch.cat([_take(u, candidates), 0.1 * _take(X, candidates)], -1)  # (B, C, 5)
     vc = _take(valid, candidates)
     d = torch.cdist(Xc, Xc)
     d = torch.where(vc.unsqueeze(1) & vc.unsqueeze(2), d, torch.full_like(d, float("inf")))
@@ -144,6 +145,18 @@ class _SearchState(NamedTuple):
     iterations: torch.Tensor
 
 
+def _in_inference_mode(fn):
+    """Run ``fn`` under ``torch.inference_mode`` (about 5% less dispatch overhead per op on CPU) and return its
+    tensors as ordinary ones (clones), which callers may modify in place."""
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with torch.inference_mode():
+            out = fn(*args, **kwargs)
+        return type(out)(*(x.clone() for x in out))
+    return run
+
+
+@_in_inference_mode
 def fit_poses(
     points_2d: torch.Tensor,
     points_3d: torch.Tensor,
@@ -297,12 +310,11 @@ def fit_poses(
     Kinv = torch.linalg.inv(Ks)
     rays = torch.cat([u, torch.ones_like(u[..., :1])], -1) @ Kinv.transpose(-1, -2)
     bearings = rays / rays.norm(dim=-1, keepdim=True)
-    X5 = torch.cat([u, 0.1 * X], -1)
 
     M = min(presample_size, N)
     subset_keys = torch.rand(B, N, generator=gen).to(device) + (~ok).to(dtype) * 2
     subset = subset_keys.topk(M, dim=1, largest=False).indices
-    probs = _Problems(u, X, bearings, Ks, torch.empty(0), pixels, subset, torch.empty(0), X5, subset_keys % 1.0)
+    probs = _Problems(u, X, bearings, Ks, torch.empty(0), pixels, subset, subset_keys % 1.0)
 
     active_valid = ok.clone()
     stopped = torch.zeros(B, dtype=torch.bool, device=device)  # no acceptable instance left to find
@@ -372,9 +384,7 @@ def _subset_problems(p: _Problems, idx: torch.Tensor, conf: torch.Tensor, valid:
     cnt = torch.zeros(len(idx), p.pixels.num_slots + 1, dtype=torch.long, device=v.device)
     cnt.scatter_reduce_(1, pixels.index, v.long(), reduce="amax", include_self=True)
     pixels = pixels._replace(num_pixels=cnt[:, :-1].sum(1))
-    subset = p.subset[idx]
-    return _Problems(p.u[idx], p.X[idx], p.bearings[idx], p.K[idx], order, pixels, subset,
-                     torch.gather(v, 1, subset), p.X5[idx], p.rkey[idx])
+    return _Problems(p.u[idx], p.X[idx], p.bearings[idx], p.K[idx], order, pixels, p.subset[idx], p.rkey[idx])
 
 
 def _sample_triplets(p: _Problems, valid: torch.Tensor, start_iter: int, n: int, max_iterations: int,
@@ -423,12 +433,17 @@ def _gather_inliers(u: torch.Tensor, X: torch.Tensor, w: torch.Tensor, rkey: tor
 
     Shape: u (B, N, 2), X (B, N, 3), w (B, N), rkey (B, N) -> (B, n, 2), (B, n, 3), (B, n)
     """
-    n = int((w > 0).sum(1).max().item()) if w.numel() else 0
-    if max_points is not None:
-        n = min(n, max_points)
-    n = max(n, 1)
-    order = torch.where(w > 0, rkey, rkey + 2.0).topk(n, dim=1, largest=False).indices
-    return _take(u, order), _take(X, order), torch.gather(w, 1, order)
+    m = w > 0
+    n = max(int(m.sum(1).max().item()) if w.numel() else 0, 1)
+    if max_points is not None and n > max_points:
+        order = torch.where(m, rkey, rkey + 2.0).topk(max_points, dim=1, largest=False).indices
+        return _take(u, order), _take(X, order), torch.gather(w, 1, order)
+    # All of them: scatter each to its rank among the selected ones (the others to a spare slot), cheaper than topk.
+    B = w.shape[0]
+    pos = torch.where(m, m.cumsum(1) - 1, n).unsqueeze(-1)
+    out = [torch.zeros(B, n + 1, x.shape[-1], dtype=x.dtype, device=x.device).scatter_(1, pos.expand_as(x), x)[:, :n]
+           for x in (u, X, w.unsqueeze(-1))]
+    return out[0], out[1], out[2][..., 0]
 
 
 def _lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
@@ -450,11 +465,8 @@ def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
     Rc, tc = R.clone(), t.clone()
     w_prev = torch.full_like(p.u[..., 0], -1.0)
     act = torch.arange(R.shape[0], device=R.device)  # problems whose inlier set still changes
+    sp, sv = p._replace(bearings=None, order=None, subset=None), valid  # (the fields read here, of act)
     for r in range(rounds):
-        if len(act) == 0:
-            break
-        sp = p if len(act) == R.shape[0] else _index_problems(p, act)
-        sv = valid[act]
         Ra, ta = Rc[act], tc[act]
         e2 = _errors(Ra.unsqueeze(1), ta.unsqueeze(1), sp.u, sp.X, sp.K)
         w = _inlier_weights(e2, sp.pixels, sv, tau if tau_select is None else tau_select)[:, 0]
@@ -501,7 +513,7 @@ def _coherent_inliers(p: _Problems, valid: torch.Tensor, e2: torch.Tensor, w: to
     C = min(max_candidates, s.shape[1])
     cand = s.topk(C, dim=1).indices
     sc = torch.gather(s, 1, cand)
-    nb, nm = _neighbour_lists(p.X5, valid & (s > 0), cand, tau_d, k)
+    nb, nm = _neighbour_lists(p.u, p.X, valid & (s > 0), cand, tau_d, k)
     s_in = soft_support(e2, tau) * valid
     unary = torch.gather(s_in, 1, cand)  # support for "inlier"
     lab = (torch.gather(w, 1, cand) > 0).to(e2.dtype)
@@ -562,23 +574,24 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
         us, Xs = _take(sp.u, sp.subset), _take(sp.X, sp.subset)
         vs = torch.gather(sv, 1, sp.subset)
-        e2s = _errors(R, t, us, Xs, sp.K)
-        pre = (soft_support(e2s, tau) * vs.unsqueeze(1)).sum(-1)
+        pre = _in_blocks(lambda b: (soft_support(_errors(R[b], t[b], us[b], Xs[b], sp.K[b]), tau)
+                                    * vs[b].unsqueeze(1)).sum(-1), R.shape[0], R.shape[1] * Xs.shape[1], device)
         pre = torch.where(ok, pre, torch.full_like(pre, -1.0))
         c = min(candidates_per_chunk, pre.shape[1])
         top = pre.topk(c, dim=1).indices
         Rc = _take(R, top)
         tc = _take(t, top)
         okc = torch.gather(ok, 1, top)
-        e2 = _errors(Rc, tc, sp.u, sp.X, sp.K)
-        qc = pose_quality(e2, sp.pixels, tau, sv)
+        qc = _in_blocks(lambda b: pose_quality(_errors(Rc[b], tc[b], sp.u[b], sp.X[b], sp.K[b]), _pixels_of(sp, b),
+                                               tau, sv[b]), Rc.shape[0], c * sp.u.shape[1], device)
         qc = torch.where(okc, qc, torch.full_like(qc, -1.0))
         qmax, am = qc.max(1)
         rows = torch.arange(len(ridx), device=device)
         Rn, tn = Rc[rows, am], tc[rows, am]
         improved = qmax > q_best[ridx]
         if confidence is not None:
-            share = ((e2[rows, am] < tau * tau) & sv).sum(1).to(dtype) / n_valid[ridx]
+            e2 = _errors(Rn.unsqueeze(1), tn.unsqueeze(1), sp.u, sp.X, sp.K)[:, 0]
+            share = ((e2 < tau * tau) & sv).sum(1).to(dtype) / n_valid[ridx]
             w_best[ridx] = torch.where(improved, share, w_best[ridx])
         Rr = torch.where(improved[:, None, None], Rn, R_best[ridx])
         tr = torch.where(improved[:, None], tn, t_best[ridx])
@@ -611,10 +624,28 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
     return _SearchState(R_best, t_best, q_best, iters)
 
 
+# Element budget of one block of the large (problems, hypotheses, correspondences) evaluations on CPU: blocks of
+# about 0.5 MB per intermediate stay in the L2 cache, which made the scoring about 2x faster than one pass over
+# the whole batch. On GPU one launch over the whole batch is best.
+_CPU_BLOCK_ELEMENTS = 1 << 16
+
+
+def _in_blocks(fn, n: int, per_row: int, device: torch.device) -> torch.Tensor:
+    """``fn(rows)`` over slices of the n rows (problems), each of about ``_CPU_BLOCK_ELEMENTS`` elements, concatenated."""
+    step = n if device.type != "cpu" else max(1, _CPU_BLOCK_ELEMENTS // max(per_row, 1))
+    if step >= n:
+        return fn(slice(None))
+    return torch.cat([fn(slice(i, i + step)) for i in range(0, n, step)])
+
+
+def _pixels_of(p: _Problems, rows) -> PixelIndex:
+    return PixelIndex(p.pixels.index[rows], p.pixels.num_slots, p.pixels.num_pixels[rows])
+
+
 def _index_problems(p: _Problems, idx: torch.Tensor) -> _Problems:
-    return _Problems(p.u[idx], p.X[idx], p.bearings[idx], p.K[idx], p.order[idx],
-                     PixelIndex(p.pixels.index[idx], p.pixels.num_slots, p.pixels.num_pixels[idx]),
-                     p.subset[idx], p.subset_valid[idx], p.X5[idx], p.rkey[idx])
+    """The problems ``idx`` (fields set to None, which a caller does not read, stay None)."""
+    return _Problems(*(None if f is None else _pixels_of(p, idx) if isinstance(f, PixelIndex) else
+                       f if f.numel() == 0 else f[idx] for f in p))
 
 
 def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, found: torch.Tensor,
