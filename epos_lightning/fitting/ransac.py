@@ -81,26 +81,32 @@ def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return out.view(*idx.shape, *x.shape[2:])
 
 
-def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Squared reprojection errors of H poses per problem, +inf behind the camera.
+def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor, unit: float = 1.0,
+            mask_behind: bool = True) -> torch.Tensor:
+    """Squared reprojection errors of H poses per problem, in units of ``unit`` px, +inf behind the camera.
+
+    With ``mask_behind=False`` points behind the camera are not marked: with z floored at 1e-6 mm they project far
+    outside any image (cheaper where only the soft support is wanted, which is 0 there either way).
 
     Shape: R (B, H, 3, 3), t (B, H, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3) -> (B, H, N)
     """
     B, H = R.shape[:2]
     N = X.shape[1]
+    if unit != 1.0:
+        K = K * torch.tensor([[1 / unit], [1 / unit], [1.0]], dtype=K.dtype, device=K.device)
+        u = u / unit
     KR = (K.unsqueeze(1) @ R).reshape(B, H * 3, 3)
     Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).reshape(B, H * 3, 1)
     # One (3H, 3) x (3, N) product per problem; the (B, H, 3, N) layout keeps each coordinate row contiguous in N
     # for the element-wise steps below (2-3x faster on CPU than the point-major layout).
     P = torch.baddbmm(Kt, KR, X.transpose(1, 2)).view(B, H, 3, N)
     z = P[:, :, 2]
-    front = z > 1e-6
     iz = z.clamp_min(1e-6).reciprocal_()
     du = torch.addcmul(-u[..., 0].unsqueeze(1), P[:, :, 0], iz)
     dv = torch.addcmul(-u[..., 1].unsqueeze(1), P[:, :, 1], iz)
     e2 = du.mul_(du).addcmul_(dv, dv)
     # Inputs are sanitised and poses finite, so e2 is finite wherever the point is in front of the camera.
-    return e2.masked_fill_(~front, float("inf"))
+    return e2.masked_fill_(z <= 1e-6, float("inf")) if mask_behind else e2
 
 
 def _inlier_weights(e2: torch.Tensor, pixels: PixelIndex, valid: torch.Tensor, tau_px: float) -> torch.Tensor:
@@ -323,7 +329,7 @@ def fit_poses(
         if not todo.any():
             break
         idx = todo.nonzero().squeeze(1)
-        sub = _subset_problems(probs, idx, conf, active_valid)
+        sub = _subset_problems(probs, idx, conf if sampler == "prosac" else None, active_valid)
         state = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q,
                                         min_iterations=min_iterations, confidence=confidence,
                                         tau_t_px2=tau_t_px2,
@@ -375,10 +381,16 @@ def fit_poses(
     return PoseFitResult(R_out, t_out, score, found, n_in, n_in_c, iters)
 
 
-def _subset_problems(p: _Problems, idx: torch.Tensor, conf: torch.Tensor, valid: torch.Tensor) -> _Problems:
+def _subset_problems(p: _Problems, idx: torch.Tensor, conf: torch.Tensor | None, valid: torch.Tensor) -> _Problems:
+    """The problems ``idx`` with their still valid correspondences ordered first, by decreasing confidence when
+    ``conf`` is given (PROSAC), else in index order (a stable partition, cheaper than a sort)."""
     v = valid[idx]
-    c = torch.where(v, conf[idx], torch.full_like(conf[idx], -float("inf")))
-    order = c.argsort(dim=1, descending=True, stable=True)
+    if conf is not None:
+        c = torch.where(v, conf[idx], torch.full_like(conf[idx], -float("inf")))
+        order = c.argsort(dim=1, descending=True, stable=True)
+    else:
+        rank = torch.where(v, v.cumsum(1) - 1, v.sum(1, keepdim=True) + (~v).cumsum(1) - 1)
+        order = torch.empty_like(rank).scatter_(1, rank, torch.arange(v.shape[1], device=v.device).expand_as(rank))
     pixels = PixelIndex(p.pixels.index[idx], p.pixels.num_slots, v.new_zeros(len(idx), dtype=torch.long))
     # |U| of the remaining pixels: early stop and hypothesis comparison look at what is left to explain.
     cnt = torch.zeros(len(idx), p.pixels.num_slots + 1, dtype=torch.long, device=v.device)
@@ -572,10 +584,11 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         keep = ok.to(dtype).topk(nh, dim=1, sorted=False).indices
         R, t, ok = _take(R, keep), _take(t, keep), torch.gather(ok, 1, keep)
         # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
-        us, Xs = _take(sp.u, sp.subset), _take(sp.X, sp.subset)
-        vs = torch.gather(sv, 1, sp.subset)
-        pre = _in_blocks(lambda b: (soft_support(_errors(R[b], t[b], us[b], Xs[b], sp.K[b]), tau)
-                                    * vs[b].unsqueeze(1)).sum(-1), R.shape[0], R.shape[1] * Xs.shape[1], device)
+        # Subset entries no longer valid are moved far off the image, where their support is 0.
+        us = torch.where(torch.gather(sv, 1, sp.subset).unsqueeze(-1), _take(sp.u, sp.subset), 1e9)
+        Xs = _take(sp.X, sp.subset)
+        pre = _in_blocks(lambda b: (1 - _errors(R[b], t[b], us[b], Xs[b], sp.K[b], tau, False)).clamp_min_(0).sum(-1),
+                         R.shape[0], R.shape[1] * Xs.shape[1], device)
         pre = torch.where(ok, pre, torch.full_like(pre, -1.0))
         c = min(candidates_per_chunk, pre.shape[1])
         top = pre.topk(c, dim=1).indices

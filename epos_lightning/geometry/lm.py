@@ -11,6 +11,7 @@ component-major points (*, 3, N), so every coordinate is a contiguous row (1.7x 
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -54,20 +55,20 @@ def check_correspondences(points_2d: torch.Tensor, points_3d: torch.Tensor, K: t
 def rodrigues(w: torch.Tensor) -> torch.Tensor:
     """Rotation matrices ``exp([w]x)`` of axis-angle vectors (radians).
 
+    ``R = I + a [w]x + b [w]x^2`` with ``a = sin(th)/th`` and ``b = (1 - cos th)/th^2 = sinc(th/2)^2 / 2``, both
+    through ``torch.sinc``, which is exact at zero (no Taylor branch; 2-3x fewer ops than one).
+
     Shape:
         - w: (*, 3) -> (*, 3, 3)
     """
-    th2 = (w * w).sum(-1, keepdim=True)
-    th = th2.sqrt()
-    small = th2 < 1e-12
-    # Taylor expansions near zero keep the coefficients finite.
-    a = torch.where(small, 1 - th2 / 6, torch.sin(th) / torch.where(small, torch.ones_like(th), th))
-    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / torch.where(small, torch.ones_like(th2), th2))
+    th = w.norm(dim=-1, keepdim=True).unsqueeze(-1)
+    a = torch.sinc(th * (1 / math.pi))
+    h = torch.sinc(th * (0.5 / math.pi))
     x, y, z = w.unbind(-1)
     zero = torch.zeros_like(x)
     W = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(*w.shape[:-1], 3, 3)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    return eye + a.unsqueeze(-1) * W + b.unsqueeze(-1) * (W @ W)
+    return torch.addcmul(torch.addcmul(eye, a, W), h * h * 0.5, W @ W)
 
 
 def _residuals(R, t, p3T, pu, pv, K):
