@@ -5,9 +5,10 @@ Every method runs in this one process at 4 px and 400 iterations. Several instan
 all peers sequentially, removing the whole pixels of each instance's inliers before the next fit (the lesson of
 the bench README); ours does it batched inside :func:`epos_lightning.fitting.fit_poses`. Accuracy uses the
 symmetry-aware MSPD/MSSD with the BOP thresholds, estimates matched greedily by score to the GT instances of
-their problem, recall over all GT instances.
+their problem, recall over all GT instances. Each method runs ``--repeat`` times (3), interleaved with the others,
+and the fastest run counts, so that a slow phase of a shared machine does not decide a ratio.
 
-    python scripts/bench_fitting.py [--data PATH] [--fresh 100] [--methods ours,poselib,cv_p3p,cv_usac]
+    python scripts/bench_fitting.py [--data PATH] [--fresh 100] [--methods ours,poselib,cv_p3p,cv_usac] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -297,6 +298,14 @@ def run_ours(ps, device="cpu", dtype=torch.float32, bucket_budget=60000, **param
     return ests, total, cpu
 
 
+def _with_median(ests, times, cpu):
+    return ests, float(np.median(times)), float(times.sum()), cpu
+
+
+def _batched(ests, total, cpu):
+    return ests, float("nan"), total, cpu
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "bench" / "pnp_public.npz")
@@ -307,6 +316,7 @@ def main():
                     help="comma list of LO[/SAMPLER[/CONFIDENCE]] for ours, e.g. lsq,none,graph,lsq/prosac,"
                          "none/uniform/0.99 (adaptive termination)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per method, interleaved; the fastest counts")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -315,16 +325,13 @@ def main():
         sets.append(generate_problems(sets[0], args.fresh, args.fresh_seed))
     methods = args.methods.split(",")
     for ps in sets:
-        rows = []  # name, metrics, median wall s (nan: batched), total wall s, total CPU s
+        runs = []  # name, run() -> (estimates, median wall s (nan: batched), total wall s, total CPU s)
         if "poselib" in methods:
-            ests, times, cpu = run_poselib(ps)
-            rows.append(("poselib_400", evaluate(ps, ests), np.median(times), times.sum(), cpu))
+            runs.append(("poselib_400", lambda ps=ps: _with_median(*run_poselib(ps))))
         if "cv_p3p" in methods:
-            ests, times, cpu = run_opencv(ps, usac=False)
-            rows.append(("cv_p3p_lm", evaluate(ps, ests), np.median(times), times.sum(), cpu))
+            runs.append(("cv_p3p_lm", lambda ps=ps: _with_median(*run_opencv(ps, usac=False))))
         if "cv_usac" in methods:
-            ests, times, cpu = run_opencv(ps, usac=True)
-            rows.append(("cv_usac_default", evaluate(ps, ests), np.median(times), times.sum(), cpu))
+            runs.append(("cv_usac_default", lambda ps=ps: _with_median(*run_opencv(ps, usac=True))))
         if "ours" in methods:
             devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
             for dev in devices:
@@ -333,9 +340,17 @@ def main():
                     kw = dict(local_optimization=lo, sampler=sampler or "uniform",
                               confidence=float(conf) if conf else None)
                     run_ours(ps, device=dev, **kw)  # warm-up (allocator, kernels)
-                    ests, total, cpu = run_ours(ps, device=dev, **kw)
                     name = f"ours_{lo}_{kw['sampler']}" + (f"_conf{conf}" if conf else "") + f"_{dev}"
-                    rows.append((name, evaluate(ps, ests), float("nan"), total, cpu))
+                    runs.append((name, lambda ps=ps, dev=dev, kw=kw: _batched(*run_ours(ps, device=dev, **kw))))
+        # Every method runs --repeat times, interleaved (a slow phase of the machine then hits all of them alike);
+        # the fastest run of each counts (results are deterministic, so its accuracy is that of every run).
+        best = {}
+        for _ in range(max(args.repeat, 1)):
+            for name, run in runs:
+                ests, med, tot, cpu = run()
+                if name not in best or cpu < best[name][4]:
+                    best[name] = (name, evaluate(ps, ests) if name not in best else best[name][1], med, tot, cpu)
+        rows = [best[name] for name, _ in runs]
         ref = next((r for r in rows if r[0] == "poselib_400"), None)
         print(f"\n## {ps.name}: {len(ps.corr)} problems, {sum(len(g[0]) for g in ps.gt)} GT instances, "
               f"torch threads {torch.get_num_threads()}")
