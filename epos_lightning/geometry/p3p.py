@@ -218,7 +218,8 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     batch = bearings.shape[:-2]
     yb, xb = bearings.reshape(-1, 3, 3), points_3d.reshape(-1, 3, 3)
 
-    finite = torch.isfinite(yb).all(-1).all(-1) & torch.isfinite(xb).all(-1).all(-1)
+    # A sum is finite only if every term is (inf - inf is NaN): one test per sample instead of two reductions.
+    finite = torch.isfinite(yb.sum((-2, -1)) + xb.sum((-2, -1)))
     # (3 points, 3 coordinates, n samples): every scalar is a contiguous vector over the samples.
     eye = torch.eye(3, dtype=dtype, device=device).unsqueeze(-1)
     yT = torch.where(finite, yb.permute(1, 2, 0), eye).contiguous()
@@ -304,25 +305,26 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     l1, l2, l3 = (c * k for c in v)
     ok = ok & (form > tiny)
 
-    # Gauss-Newton polish of the depths on the three original equations.
+    # Gauss-Newton polish of the depths on the three original equations F = 0, with half their Jacobian
+    # [[g12, h12, 0], [g13, 0, h13], [0, g23, h23]], g_ij = l_i + c_ij l_j and h_ij = l_j + c_ij l_i, for which
+    # F_ij = l_i g_ij + l_j h_ij - a_ij; the step is adj(J/2) F / (2 det(J/2)).
     s12, s13, s23 = a12.unsqueeze(-1), a13.unsqueeze(-1), a23.unsqueeze(-1)
     for _ in range(newton_steps):
-        F1 = l1 * l1 + l2 * l2 + 2 * c12 * l1 * l2 - s12
-        F2 = l1 * l1 + l3 * l3 + 2 * c13 * l1 * l3 - s13
-        F3 = l2 * l2 + l3 * l3 + 2 * c23 * l2 * l3 - s23
-        # J = [[j00, j01, 0], [j10, 0, j12], [0, j21, j22]]
-        j00, j01 = 2 * (l1 + c12 * l2), 2 * (l2 + c12 * l1)
-        j10, j12 = 2 * (l1 + c13 * l3), 2 * (l3 + c13 * l1)
-        j21, j22 = 2 * (l2 + c23 * l3), 2 * (l3 + c23 * l2)
-        det = -j00 * j12 * j21 - j01 * j10 * j22
-        jmax = torch.stack([j00, j01, j10, j12, j21, j22]).abs().amax(0)
+        g12, h12 = torch.addcmul(l1, c12, l2), torch.addcmul(l2, c12, l1)
+        g13, h13 = torch.addcmul(l1, c13, l3), torch.addcmul(l3, c13, l1)
+        g23, h23 = torch.addcmul(l2, c23, l3), torch.addcmul(l3, c23, l2)
+        F1 = torch.addcmul(l1 * g12, l2, h12).sub_(s12)
+        F2 = torch.addcmul(l1 * g13, l3, h13).sub_(s13)
+        F3 = torch.addcmul(l2 * g23, l3, h23).sub_(s23)
+        m1, m2, m3 = h13 * g23, h12 * h23, h12 * h13
+        det = -torch.addcmul(g12 * m1, g13, m2)
+        jmax = torch.stack([g12, h12, g13, h13, g23, h23]).abs().amax(0)
         good = det.abs() > 1e-10 * (jmax ** 3 + tiny)
-        inv = 1.0 / torch.where(good, det, torch.ones_like(det))
-        # adj(J) F / det
-        d1 = (-j12 * j21 * F1 - j01 * j22 * F2 + j01 * j12 * F3) * inv
-        d2 = (-j10 * j22 * F1 + j00 * j22 * F2 - j00 * j12 * F3) * inv
-        d3 = (j10 * j21 * F1 - j00 * j21 * F2 - j01 * j10 * F3) * inv
-        upd = good & torch.isfinite(d1) & torch.isfinite(d2) & torch.isfinite(d3)
+        ninv = torch.where(good, det, torch.ones_like(det)).reciprocal().mul_(-0.5)
+        d1 = torch.addcmul(m1 * F1, m2, F2).addcmul_(m3, F3, value=-1).mul_(ninv)
+        d2 = torch.addcmul(g13 * h23 * F1, g12 * h23, F2, value=-1).addcmul_(g12 * h13, F3).mul_(ninv)
+        d3 = torch.addcmul(g12 * g23 * F2, h12 * g13, F3).addcmul_(g13 * g23, F1, value=-1).mul_(ninv)
+        upd = good & torch.isfinite(d1 + d2 + d3)
         l1, l2, l3 = torch.where(upd, l1 - d1, l1), torch.where(upd, l2 - d2, l2), torch.where(upd, l3 - d3, l3)
 
     root_scale = scale.sqrt().unsqueeze(-1)
@@ -343,7 +345,7 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
          for r in range(3)]
     R = torch.stack([e for row in R for e in row], -1).view(-1, 4, 3, 3)
     t = torch.stack(t, -1)
-    ok = ok & torch.isfinite(R).all(-1).all(-1) & torch.isfinite(t).all(-1)
+    ok = ok & torch.isfinite(R.view(*ok.shape, 9).sum(-1) + t.sum(-1))
     R = torch.where(ok[..., None, None], R, torch.eye(3, dtype=dtype, device=device))
     t = torch.where(ok.unsqueeze(-1), t, torch.zeros_like(t))
     return P3PSolutions(R.view(*batch, 4, 3, 3).to(out_dtype), t.view(*batch, 4, 3).to(out_dtype),
