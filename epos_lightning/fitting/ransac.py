@@ -432,11 +432,17 @@ def _hypotheses(p: _Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2:
     e1, e2 = X3[..., 1, :] - X3[..., 0, :], X3[..., 2, :] - X3[..., 0, :]
     cr = _cross(e1, e2).norm(dim=-1)
     noncollinear = cr > 1e-3 * e1.norm(dim=-1) * e2.norm(dim=-1) + 1e-9
-    good = v3 & distinct & (area2d >= max(tau_t_px2, 1e-6)) & noncollinear
-    sol = solve_p3p(y3, X3, compute_dtype=p3p_dtype)
-    det = torch.linalg.det(sol.R_m2c)
-    ok = sol.valid & good.unsqueeze(-1) & (det > 0.95)
-    return sol.R_m2c.reshape(B, 4 * n, 3, 3), sol.t_m2c.reshape(B, 4 * n, 3), ok.reshape(B, 4 * n)
+    good = (v3 & distinct & (area2d >= max(tau_t_px2, 1e-6)) & noncollinear).view(-1)
+    # Only the samples that passed the tests go to P3P (about a quarter fail, mostly on the area).
+    gi = good.nonzero().squeeze(1)
+    sol = solve_p3p(y3.view(-1, 3, 3)[gi], X3.view(-1, 3, 3)[gi], compute_dtype=p3p_dtype)
+    Rs = sol.R_m2c
+    det = (_cross(Rs[..., 0, :], Rs[..., 1, :]) * Rs[..., 2, :]).sum(-1)
+    R = torch.eye(3, dtype=Rs.dtype, device=Rs.device).repeat(B * n, 4, 1, 1)
+    t = Rs.new_zeros(B * n, 4, 3)
+    ok = torch.zeros(B * n, 4, dtype=torch.bool, device=Rs.device)
+    R[gi], t[gi], ok[gi] = Rs, sol.t_m2c, sol.valid & (det > 0.95)
+    return R.view(B, 4 * n, 3, 3), t.view(B, 4 * n, 3), ok.view(B, 4 * n)
 
 
 def _gather_inliers(u: torch.Tensor, X: torch.Tensor, w: torch.Tensor, rkey: torch.Tensor, max_points: int | None):
