@@ -679,23 +679,20 @@ def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: t
     pixels = PixelIndex(p.pixels.index[idx], p.pixels.num_slots, p.pixels.num_pixels[idx])
     Rs, ts, fs = R[idx], t[idx], found[idx]
     I = Rs.shape[1]
+    pi, ii = fs.nonzero(as_tuple=True)  # the found instances: problem (row of idx) and slot
+    uf, Xf, Kf, kf = u[pi], X[pi], K[pi], p.rkey[idx][pi]
+    inf = torch.full_like(u[..., 0], float("inf")).unsqueeze(1)
     for _ in range(rounds):
-        e2 = _errors(Rs, ts, u, X, K)
-        e2 = torch.where(fs.unsqueeze(-1), e2, torch.full_like(e2, float("inf")))
-        w = _inlier_weights(e2, pixels, v, tau)  # per instance, best correspondence of each pixel
-        # Pixel error of each instance, then the owner of every pixel.
+        e2 = torch.where(fs.unsqueeze(-1) & v.unsqueeze(1), _errors(Rs, ts, u, X, K), inf)
+        # Error of each pixel under each instance, the owner of every pixel, and each instance's inliers among the
+        # correspondences at its own pixels (the best one per pixel, within the threshold).
         best_pix = pixel_min(e2, pixels.index, pixels.num_slots)  # (b, I, P+1)
         owner = best_pix.argmin(1)  # (b, P+1)
-        own_c = torch.gather(owner, 1, pixels.index)  # (b, N)
-        mine = own_c.unsqueeze(1) == torch.arange(I, device=u.device).view(1, I, 1)
-        w = w * mine
-        enough = (w.sum(-1) >= 6) & fs
-        flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
-        Rn, tn = _lm_on_inliers(flat(Rs), flat(ts), flat(u.unsqueeze(1).expand(-1, I, -1, -1)),
-                                flat(X.unsqueeze(1).expand(-1, I, -1, -1)), flat(K.unsqueeze(1).expand(-1, I, -1, -1)),
-                                flat(w), flat(p.rkey[idx].unsqueeze(1).expand(-1, I, -1)), iterations, None)
-        Rn, tn = Rn.view_as(Rs), tn.view_as(ts)
-        fine = enough & torch.isfinite(Rn).all(-1).all(-1) & torch.isfinite(tn).all(-1)
-        Rs = torch.where(fine[..., None, None], Rn, Rs)
-        ts = torch.where(fine[..., None], tn, ts)
+        mine = torch.gather(owner, 1, pixels.index).unsqueeze(1) == torch.arange(I, device=u.device).view(1, I, 1)
+        best_c = torch.gather(best_pix, 2, pixels.index.unsqueeze(1).expand_as(e2))
+        w = ((e2 <= best_c) & (e2 < tau * tau) & mine).to(e2.dtype)[pi, ii]  # (found, N)
+        Rn, tn = _lm_on_inliers(Rs[pi, ii], ts[pi, ii], uf, Xf, Kf, w, kf, iterations, None)
+        fine = (w.sum(-1) >= 6) & torch.isfinite(Rn).all(-1).all(-1) & torch.isfinite(tn).all(-1)
+        Rs[pi, ii] = torch.where(fine[:, None, None], Rn, Rs[pi, ii])
+        ts[pi, ii] = torch.where(fine[:, None], tn, ts[pi, ii])
     R[idx], t[idx] = Rs, ts
