@@ -396,7 +396,8 @@ def _subset_problems(p: _Problems, idx: torch.Tensor, conf: torch.Tensor | None,
     cnt = torch.zeros(len(idx), p.pixels.num_slots + 1, dtype=torch.long, device=v.device)
     cnt.scatter_reduce_(1, pixels.index, v.long(), reduce="amax", include_self=True)
     pixels = pixels._replace(num_pixels=cnt[:, :-1].sum(1))
-    return _Problems(p.u[idx], p.X[idx], p.bearings[idx], p.K[idx], order, pixels, p.subset[idx], p.rkey[idx])
+    sub = p if len(idx) == len(p.u) else _index_problems(p._replace(pixels=None), idx)  # all: no copies
+    return sub._replace(order=order, pixels=pixels)
 
 
 def _sample_triplets(p: _Problems, valid: torch.Tensor, start_iter: int, n: int, max_iterations: int,
@@ -457,11 +458,10 @@ def _gather_inliers(u: torch.Tensor, X: torch.Tensor, w: torch.Tensor, rkey: tor
         order = torch.where(m, rkey, rkey + 2.0).topk(max_points, dim=1, largest=False).indices
         return _take(u, order), _take(X, order), torch.gather(w, 1, order)
     # All of them: scatter each to its rank among the selected ones (the others to a spare slot), cheaper than topk.
-    B = w.shape[0]
-    pos = torch.where(m, m.cumsum(1) - 1, n).unsqueeze(-1)
-    out = [torch.zeros(B, n + 1, x.shape[-1], dtype=x.dtype, device=x.device).scatter_(1, pos.expand_as(x), x)[:, :n]
-           for x in (u, X, w.unsqueeze(-1))]
-    return out[0], out[1], out[2][..., 0]
+    uXw = torch.cat([u, X, w.unsqueeze(-1)], -1)
+    pos = torch.where(m, m.cumsum(1) - 1, n).unsqueeze(-1).expand_as(uXw)
+    out = uXw.new_zeros(w.shape[0], n + 1, 6).scatter_(1, pos, uXw)[:, :n]
+    return out[..., :2], out[..., 2:5], out[..., 5]
 
 
 def _lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
