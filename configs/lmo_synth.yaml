@@ -7,15 +7,15 @@
 #   epos fit -c configs/lmo_synth.yaml
 # With your own copy of LM-O (the full test split has 200 images):
 #   epos fit -c configs/lmo_synth.yaml --data.objects /data/bop/lmo/models --data.val_source /data/bop/lmo
-# On a GPU: scripts/lmo_synth_gpu.sh (640x480, n = 64, about 8 minutes of training).
+# On a GPU: scripts/lmo_synth.py --preset gpu (640x480, n = 64, about 8 minutes of training).
 # Afterwards, where the errors come from: scripts/error_breakdown.py --config configs/lmo_synth.yaml ...
 seed_everything: 0
 trainer:
   accelerator: auto
   devices: 1
-  max_steps: 900
+  max_steps: 1600
   max_time: "00:00:30:00"
-  val_check_interval: 450
+  val_check_interval: 800
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   logger:

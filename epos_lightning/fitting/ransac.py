@@ -23,6 +23,9 @@ set-up (``notes/epos_original.md`` Sec. 6), arranged for batches:
 
 The per-instance ``score`` is the quality q of the final pose over all pixels of the problem, so it ranks a
 well-supported instance above a poorly supported one.
+
+On CPU the scoring of many hypotheses against many correspondences runs in cache-sized blocks of problems, and
+everything runs under ``torch.inference_mode`` (the result holds ordinary tensors).
 """
 
 from __future__ import annotations
@@ -644,13 +647,13 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
 
 
 # Element budget of one block of the large (problems, hypotheses, correspondences) evaluations on CPU: blocks of
-# about 0.5 MB per intermediate stay in the L2 cache, which made the scoring about 2x faster than one pass over
-# the whole batch. On GPU one launch over the whole batch is best.
+# 256 KB per float32 intermediate stay in the L2 cache, which made the scoring about 2x faster than one pass over
+# the whole batch (2^15 to 2^18 measured alike). On GPU one launch over the whole batch is best.
 _CPU_BLOCK_ELEMENTS = 1 << 16
 
 
 def _in_blocks(fn, n: int, per_row: int, device: torch.device) -> torch.Tensor:
-    """``fn(rows)`` over slices of the n rows (problems), each of about ``_CPU_BLOCK_ELEMENTS`` elements, concatenated."""
+    """``fn(rows)`` on slices of the n rows (problems) of about ``_CPU_BLOCK_ELEMENTS`` elements, concatenated."""
     step = n if device.type != "cpu" else max(1, _CPU_BLOCK_ELEMENTS // max(per_row, 1))
     if step >= n:
         return fn(slice(None))

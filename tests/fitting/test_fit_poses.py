@@ -142,6 +142,46 @@ def test_deterministic_for_seed():
     assert torch.equal(a.R_m2c, b.R_m2c) and torch.equal(a.t_m2c, b.t_m2c) and torch.equal(a.score, b.score)
 
 
+def test_cache_blocks_do_not_change_results(monkeypatch):
+    """Scoring in cache-sized blocks of problems (CPU) gives exactly what one pass over the batch gives."""
+    import epos_lightning.fitting.ransac as ransac
+
+    rng = np.random.default_rng(21)
+    probs = [make_problem(rng, n_inst=1 + i % 2, n_pix=150, outlier_frac=0.4) for i in range(5)]
+    (u, X, c, pix, K), v = _batch(probs, torch.float32, "cpu")
+    mi = torch.tensor([1, 2, 1, 2, 1])
+    whole = fit_poses(u, X, c, pix, K, mi, v)
+    monkeypatch.setattr(ransac, "_CPU_BLOCK_ELEMENTS", 1)  # every problem its own block
+    blocked = fit_poses(u, X, c, pix, K, mi, v)
+    for a, b in zip(whole, blocked):
+        assert torch.equal(a, b)
+    assert whole.found[:, 0].all()
+
+
+def test_results_are_ordinary_tensors():
+    """fit_poses computes under inference mode but hands back tensors a caller may modify and use in autograd."""
+    rng = np.random.default_rng(22)
+    (u, X, c, pix, K), v = _batch([make_problem(rng)], torch.float32, "cpu")
+    res = fit_poses(u, X, c, pix, K, torch.tensor([1]), v)
+    assert not any(x.is_inference() for x in res)
+    res.t_m2c[0, 0, 2] += 1.0
+    (torch.ones(3, requires_grad=True) * res.t_m2c[0, 0]).sum().backward()
+
+
+def test_valid_first_order_is_a_stable_partition():
+    """The uniform sampler draws ranks among the valid correspondences: the order lists them first, in index order."""
+    import epos_lightning.fitting.ransac as ransac
+
+    rng = np.random.default_rng(23)
+    (u, X, c, pix, K), v = _batch([make_problem(rng, n_pix=20, n_alt=2)] * 3, torch.float32, "cpu")  # N = 40
+    valid = torch.rand(3, 40, generator=torch.Generator().manual_seed(0)) > 0.5
+    p = ransac._Problems(u, X, X, K, torch.empty(0), compact_pixel_ids(pix, v), torch.zeros(3, 4, dtype=torch.long),
+                         torch.zeros(3, 40))
+    order = ransac._subset_problems(p, torch.arange(3), None, valid).order
+    for b in range(3):
+        assert torch.equal(order[b], torch.cat([valid[b].nonzero()[:, 0], (~valid[b]).nonzero()[:, 0]]))
+
+
 def _degenerate_batch(rng, dtype):
     """Problems that must give found=False (and no NaN, no exception)."""
     probs = []
