@@ -343,12 +343,14 @@ def main():
                     name = f"ours_{lo}_{kw['sampler']}" + (f"_conf{conf}" if conf else "") + f"_{dev}"
                     runs.append((name, lambda ps=ps, dev=dev, kw=kw: _batched(*run_ours(ps, device=dev, **kw))))
         # Every method runs --repeat times, interleaved (a slow phase of the machine then hits all of them alike);
-        # the fastest run of each counts (results are deterministic, so its accuracy is that of every run).
+        # the fastest run of each counts (results are deterministic, so its accuracy is that of every run): by CPU
+        # time, on CUDA by wall time.
         best = {}
         for _ in range(max(args.repeat, 1)):
             for name, run in runs:
                 ests, med, tot, cpu = run()
-                if name not in best or cpu < best[name][4]:
+                key = 3 if name.endswith("_cuda") else 4
+                if name not in best or (tot, cpu)[key - 3] < best[name][key]:
                     best[name] = (name, evaluate(ps, ests) if name not in best else best[name][1], med, tot, cpu)
         rows = [best[name] for name, _ in runs]
         ref = next((r for r in rows if r[0] == "poselib_400"), None)
