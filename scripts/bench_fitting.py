@@ -345,14 +345,16 @@ def main():
         # Every method runs --repeat times, interleaved (a slow phase of the machine then hits all of them alike);
         # the fastest run of each counts (results are deterministic, so its accuracy is that of every run): by CPU
         # time, on CUDA by wall time.
-        best = {}
+        best, metrics = {}, {}
         for _ in range(max(args.repeat, 1)):
             for name, run in runs:
                 ests, med, tot, cpu = run()
-                key = 3 if name.endswith("_cuda") else 4
-                if name not in best or (tot, cpu)[key - 3] < best[name][key]:
-                    best[name] = (name, evaluate(ps, ests) if name not in best else best[name][1], med, tot, cpu)
-        rows = [best[name] for name, _ in runs]
+                if name not in metrics:
+                    metrics[name] = evaluate(ps, ests)
+                speed = tot if name.endswith("_cuda") else cpu
+                if name not in best or speed < best[name][0]:
+                    best[name] = (speed, med, tot, cpu)
+        rows = [(name, metrics[name], *best[name][1:]) for name, _ in runs]
         ref = next((r for r in rows if r[0] == "poselib_400"), None)
         print(f"\n## {ps.name}: {len(ps.corr)} problems, {sum(len(g[0]) for g in ps.gt)} GT instances, "
               f"torch threads {torch.get_num_threads()}")

@@ -84,9 +84,9 @@ def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return out.view(*idx.shape, *x.shape[2:])
 
 
-def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor, unit: float = 1.0,
+def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
             mask_behind: bool = True) -> torch.Tensor:
-    """Squared reprojection errors of H poses per problem, in units of ``unit`` px, +inf behind the camera.
+    """Squared reprojection errors of H poses per problem, +inf behind the camera.
 
     With ``mask_behind=False`` points behind the camera are not marked: with z floored at 1e-6 mm they project far
     outside any image (cheaper where only the soft support is wanted, which is 0 there either way).
@@ -95,9 +95,6 @@ def _errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, 
     """
     B, H = R.shape[:2]
     N = X.shape[1]
-    if unit != 1.0:
-        K = K * torch.tensor([[1 / unit], [1 / unit], [1.0]], dtype=K.dtype, device=K.device)
-        u = u / unit
     KR = (K.unsqueeze(1) @ R).reshape(B, H * 3, 3)
     Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).reshape(B, H * 3, 1)
     # One (3H, 3) x (3, N) product per problem; the (B, H, 3, N) layout keeps each coordinate row contiguous in N
@@ -394,7 +391,7 @@ def _subset_problems(p: _Problems, idx: torch.Tensor, conf: torch.Tensor | None,
     else:
         rank = torch.where(v, v.cumsum(1) - 1, v.sum(1, keepdim=True) + (~v).cumsum(1) - 1)
         order = torch.empty_like(rank).scatter_(1, rank, torch.arange(v.shape[1], device=v.device).expand_as(rank))
-    pixels = PixelIndex(p.pixels.index[idx], p.pixels.num_slots, v.new_zeros(len(idx), dtype=torch.long))
+    pixels = _pixels_of(p, idx)
     # |U| of the remaining pixels: early stop and hypothesis comparison look at what is left to explain.
     cnt = torch.zeros(len(idx), p.pixels.num_slots + 1, dtype=torch.long, device=v.device)
     cnt.scatter_reduce_(1, pixels.index, v.long(), reduce="amax", include_self=True)
@@ -486,7 +483,8 @@ def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
     Rc, tc = R.clone(), t.clone()
     w_prev = torch.full_like(p.u[..., 0], -1.0)
     act = torch.arange(R.shape[0], device=R.device)  # problems whose inlier set still changes
-    sp, sv = p._replace(bearings=None, order=None, subset=None), valid  # (the fields read here, of act)
+    # Only the fields read here, cut down to the problems of act whenever act shrinks.
+    sp, sv = p._replace(bearings=None, order=None, subset=None), valid
     for r in range(rounds):
         Ra, ta = Rc[act], tc[act]
         e2 = _errors(Ra.unsqueeze(1), ta.unsqueeze(1), sp.u, sp.X, sp.K)
@@ -593,10 +591,12 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         keep = ok.to(dtype).topk(nh, dim=1, sorted=False).indices
         R, t, ok = _take(R, keep), _take(t, keep), torch.gather(ok, 1, keep)
         # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
+        # Errors in units of tau (pixels and K's first two rows scaled once), so that the support is 1 - e2.
         # Subset entries no longer valid are moved far off the image, where their support is 0.
-        us = torch.where(torch.gather(sv, 1, sp.subset).unsqueeze(-1), _take(sp.u, sp.subset), 1e9)
+        us = torch.where(torch.gather(sv, 1, sp.subset).unsqueeze(-1), _take(sp.u, sp.subset) / tau, 1e9)
         Xs = _take(sp.X, sp.subset)
-        pre = _in_blocks(lambda b: (1 - _errors(R[b], t[b], us[b], Xs[b], sp.K[b], tau, False)).clamp_min_(0).sum(-1),
+        Kt = sp.K * torch.tensor([[1 / tau], [1 / tau], [1.0]], dtype=dtype, device=device)
+        pre = _in_blocks(lambda b: (1 - _errors(R[b], t[b], us[b], Xs[b], Kt[b], False)).clamp_min_(0).sum(-1),
                          R.shape[0], R.shape[1] * Xs.shape[1], device)
         pre = torch.where(ok, pre, torch.full_like(pre, -1.0))
         c = min(candidates_per_chunk, pre.shape[1])
@@ -679,11 +679,11 @@ def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: t
         return
     idx = multi.nonzero().squeeze(1)
     u, X, K, v = p.u[idx], p.X[idx], p.K[idx], valid[idx]
-    pixels = PixelIndex(p.pixels.index[idx], p.pixels.num_slots, p.pixels.num_pixels[idx])
+    pixels = _pixels_of(p, idx)
     Rs, ts, fs = R[idx], t[idx], found[idx]
     I = Rs.shape[1]
     pi, ii = fs.nonzero(as_tuple=True)  # the found instances: problem (row of idx) and slot
-    uf, Xf, Kf, kf = u[pi], X[pi], K[pi], p.rkey[idx][pi]
+    uf, Xf, Kf, kf = u[pi], X[pi], K[pi], p.rkey[idx[pi]]
     inf = torch.full_like(u[..., 0], float("inf")).unsqueeze(1)
     for _ in range(rounds):
         e2 = torch.where(fs.unsqueeze(-1) & v.unsqueeze(1), _errors(Rs, ts, u, X, K), inf)
