@@ -15,8 +15,8 @@ set-up (``notes/epos_original.md`` Sec. 6), arranged for batches:
   graph cut on the 5D neighbourhood graph ``[u, v, 0.1 x, 0.1 y, 0.1 z]``, radius ``tau_d``); kept only when q
   improves; off by default because the benchmark showed no gain;
 * early stop per problem once q >= ``tau_q`` (checked after every chunk);
-* final EPnP + LM refinement on the inliers, iterated with inlier re-selection (``refine_rounds``; the rounds,
-  not the LM iterations, are what moves the accuracy); an instance is accepted with at least ``min_inliers``
+* final EPnP + LM refinement of the best hypothesis: one LM whose inliers are re-selected before every
+  iteration, among the candidates near the start pose; an instance is accepted with at least ``min_inliers``
   inlier pixels;
 * several instances: after each accepted instance the *whole pixels* it explains are removed and the search
   repeats; then a PEARL-like step assigns every pixel to the instance that explains it best, and refits.
@@ -188,11 +188,10 @@ def fit_poses(
     presample_size: int = 128,
     candidates_per_chunk: int = 8,
     local_optimization: Literal["none", "lsq", "graph"] = "none",
-    lo_iterations: int = 3,
+    lo_iterations: int = 10,
     lo_max_points: int = 256,
     spatial_coherence_weight: float = 0.1,
-    refine_rounds: int = 10,
-    refine_iterations: int = 3,
+    refine_iterations: int = 20,
     refine_tau_px: float | None = None,
     refine_max_points: int | None = None,
     reassign: bool = True,
@@ -236,15 +235,16 @@ def fit_poses(
             inliers) after each chunk. Off by default: with the final refinement below, neither variant helped on
             ``scripts/bench_fitting.py`` (they lift the q of wrong hypotheses over tau_q, which then stop the
             search early), and ``"graph"`` costs ~15x the run time.
-        lo_iterations: inlier re-selection rounds of one local optimisation.
-        lo_max_points: at most this many inliers (a fixed random choice) enter the LM of a local optimisation.
+        lo_iterations: LM iterations of one local optimisation (inliers re-selected before each).
+        lo_max_points: at most this many candidates (a fixed random choice) enter a local optimisation.
         spatial_coherence_weight: weight of the neighbourhood term of the ``"graph"`` inlier selection.
-        refine_rounds: EPnP + LM inlier re-selection rounds of the final refinement.
-        refine_iterations: LM iterations per round.
+        refine_iterations: LM iterations of the final refinement, the inliers re-selected before each (among the
+            correspondences within twice the threshold of the start pose); each pose stops on its own once
+            neither its inliers nor its cost change. Most take 5-8.
         refine_tau_px: inlier threshold of the final refinement (default: the effective threshold).
-        refine_max_points: at most this many inliers (fixed random choice) per LM of the final refinement.
+        refine_max_points: at most this many of its candidates (fixed random choice) enter the final refinement.
         reassign: PEARL-like re-assignment of pixels to instances and refit when several were found.
-        reassign_rounds: re-assignment + LM rounds.
+        reassign_rounds: re-assignment + LM (3 iterations) rounds.
         p3p_dtype: precision of the P3P algebra (None: that of the inputs; the few near-tangent solutions that
             single precision loses made no difference on the benchmark; see :func:`solve_p3p`).
         seed: seed of the sampler; results are deterministic for a seed.
@@ -340,7 +340,7 @@ def fit_poses(
                                         candidates_per_chunk=candidates_per_chunk,
                                         local_optimization=local_optimization, lo_iterations=lo_iterations,
                                         spatial_coherence_weight=spatial_coherence_weight,
-                                        refine_rounds=refine_rounds, refine_iterations=refine_iterations,
+                                        refine_iterations=refine_iterations,
                                         lo_max_points=lo_max_points, refine_tau_px=refine_tau_px,
                                         refine_max_points=refine_max_points, p3p_dtype=p3p_dtype, gen=gen)
         e2 = _errors(state.R.unsqueeze(1), state.t.unsqueeze(1), sub.u, sub.X, sub.K)
@@ -362,8 +362,7 @@ def fit_poses(
 
     if reassign and I > 1:
         _reassign_and_refit(probs, ok, R_out, t_out, found, tau=tau if refine_tau_px is None else refine_tau_px,
-                            rounds=reassign_rounds,
-                            iterations=refine_iterations)
+                            rounds=reassign_rounds)
 
     # Final scores and inlier counts over all pixels of the problem.
     e2 = _errors(R_out, t_out, u, X, Ks)
@@ -446,77 +445,92 @@ def _hypotheses(p: _Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2:
     return R.view(B, 4 * n, 3, 3), t.view(B, 4 * n, 3), ok.view(B, 4 * n)
 
 
-def _gather_inliers(u: torch.Tensor, X: torch.Tensor, w: torch.Tensor, rkey: torch.Tensor, max_points: int | None):
-    """The correspondences with w > 0 gathered densely (at most ``max_points`` per pose, picked by the fixed random
-    keys), so that the cost of a solver follows the inlier count instead of the padded N; padding gets weight 0.
+def _dense_rows(m: torch.Tensor, max_points: int | None = None, rkey: torch.Tensor | None = None):
+    """Positions of the True entries of each row of ``m`` packed to the front (at most ``max_points``, picked by
+    the fixed random keys ``rkey``), so that the cost of a solver follows their count instead of the padded N.
+
+    Shape: m (B, N) bool, rkey (B, N) -> idx (B, n) int64 (0 in the padding), mask (B, n) bool
+    """
+    B, N = m.shape
+    n = max(int(m.sum(1).max().item()) if m.numel() else 0, 1)
+    if max_points is not None and n > max_points:
+        keys, idx = torch.where(m, rkey, rkey + 2.0).topk(max_points, dim=1, largest=False)
+        return idx, keys < 2.0
+    # All of them: each goes to its rank among the selected ones (the others to a spare slot), cheaper than topk.
+    pos = torch.where(m, m.cumsum(1) - 1, n)
+    src = torch.arange(N, device=m.device).expand(B, N)
+    idx = torch.zeros(B, n + 1, dtype=torch.long, device=m.device).scatter_(1, pos, src)[:, :n]
+    return idx, torch.arange(n, device=m.device) < m.sum(1, keepdim=True)
+
+
+def _gather_inliers(u: torch.Tensor, X: torch.Tensor, w: torch.Tensor, max_points: int | None = None,
+                    rkey: torch.Tensor | None = None):
+    """The correspondences with w > 0 gathered densely (see :func:`_dense_rows`); padding gets weight 0.
 
     Shape: u (B, N, 2), X (B, N, 3), w (B, N), rkey (B, N) -> (B, n, 2), (B, n, 3), (B, n)
     """
-    m = w > 0
-    n = max(int(m.sum(1).max().item()) if w.numel() else 0, 1)
-    if max_points is not None and n > max_points:
-        order = torch.where(m, rkey, rkey + 2.0).topk(max_points, dim=1, largest=False).indices
-        return _take(u, order), _take(X, order), torch.gather(w, 1, order)
-    # All of them: scatter each to its rank among the selected ones (the others to a spare slot), cheaper than topk.
-    uXw = torch.cat([u, X, w.unsqueeze(-1)], -1)
-    pos = torch.where(m, m.cumsum(1) - 1, n).unsqueeze(-1).expand_as(uXw)
-    out = uXw.new_zeros(w.shape[0], n + 1, 6).scatter_(1, pos, uXw)[:, :n]
-    return out[..., :2], out[..., 2:5], out[..., 5]
+    idx, m = _dense_rows(w > 0, max_points, rkey)
+    return _take(u, idx), _take(X, idx), torch.gather(w, 1, idx) * m
 
 
 def _lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
-                   w: torch.Tensor, rkey: torch.Tensor, iterations: int, max_points: int | None):
+                   w: torch.Tensor, iterations: int):
     """LM on the correspondences with w > 0 only (see :func:`_gather_inliers`).
 
-    Shape: R (B, 3, 3), t (B, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3), w (B, N), rkey (B, N)
+    Shape: R (B, 3, 3), t (B, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3), w (B, N)
     """
-    ug, Xg, wg = _gather_inliers(u, X, w, rkey, max_points)
+    ug, Xg, wg = _gather_inliers(u, X, w)
     lm = refine_pose_lm(R, t, ug, Xg, K, weights=wg, iterations=iterations)
     return lm.R_m2c, lm.t_m2c
 
 
 def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, tau: float,
-            rounds: int, iterations: int, use_epnp: bool, graph_weight: float | None, tau_d: float,
-            accept_ratio: float, max_points: int | None = None, tau_select: float | None = None):
-    """Iterated inlier selection + LM from (R, t) (B poses); keeps a result only if q >= accept_ratio * q."""
-    Rb, tb, qb = R, t, q
-    Rc, tc = R.clone(), t.clone()
-    w_prev = torch.full_like(p.u[..., 0], -1.0)
-    act = torch.arange(R.shape[0], device=R.device)  # problems whose inlier set still changes
-    # Only the fields read here, cut down to the problems of act whenever act shrinks.
-    sp, sv = p._replace(bearings=None, order=None, subset=None), valid
-    for r in range(rounds):
-        Ra, ta = Rc[act], tc[act]
-        e2 = _errors(Ra.unsqueeze(1), ta.unsqueeze(1), sp.u, sp.X, sp.K)
-        w = _inlier_weights(e2, sp.pixels, sv, tau if tau_select is None else tau_select)[:, 0]
+            iterations: int, use_epnp: bool, graph_weight: float | None, tau_d: float, accept_ratio: float,
+            max_points: int | None = None, tau_select: float | None = None, reach: float = 2.0):
+    """LM from (R, t) (B poses) with the inliers re-selected before every iteration; keeps a result only if
+    q >= accept_ratio * q.
+
+    The inliers are re-selected among the candidates within ``reach`` times the threshold of the start pose
+    (gathered once), so that an iteration costs in their number instead of the padded N.
+    """
+    tau_s = tau if tau_select is None else tau_select
+    e2 = _errors(R.unsqueeze(1), t.unsqueeze(1), p.u, p.X, p.K)
+    w = _inlier_weights(e2, p.pixels, valid, tau_s)[:, 0]
+    if graph_weight is not None:
+        w = _coherent_inliers(p, valid, e2[:, 0], w, tau, tau_d, graph_weight)
+    enough = w.sum(1) >= 6
+    R0, t0 = R, t
+    if use_epnp:
+        ug, Xg, wg = _gather_inliers(p.u, p.X, w, max_points, p.rkey)
+        ep = solve_epnp(ug, Xg, p.K, weights=wg)
+        e2e = _errors(ep.R_m2c.unsqueeze(1), ep.t_m2c.unsqueeze(1), p.u, p.X, p.K)
+        qe = pose_quality(e2e, p.pixels, tau, valid)[:, 0]
+        take = ep.valid & enough & (qe > q)
+        R0 = torch.where(take[:, None, None], ep.R_m2c, R)
+        t0 = torch.where(take[:, None], ep.t_m2c, t)
+        e2 = torch.where(take[:, None, None], e2e, e2)
+    idx, m = _dense_rows(valid & (e2[:, 0] < (reach * tau_s) ** 2), max_points, p.rkey)
+    cand = _Problems(_take(p.u, idx), _take(p.X, idx), None, p.K, None,
+                     PixelIndex(torch.where(m, torch.gather(p.pixels.index, 1, idx), p.pixels.num_slots),
+                                p.pixels.num_slots, p.pixels.num_pixels), None, None)
+
+    def select(e2c, rows):
+        every = len(rows) == len(m)
+        cm = m if every else m[rows]
+        wc = _inlier_weights(e2c.unsqueeze(1), cand.pixels if every else _pixels_of(cand, rows), cm, tau_s)[:, 0]
         if graph_weight is not None:
-            w = _coherent_inliers(sp, sv, e2[:, 0], w, tau, tau_d, graph_weight)
-        # A problem whose inliers did not change would get the same pose again: drop it from later rounds.
-        moving = (w != w_prev[act]).any(1)
-        w_prev[act] = w
-        if not bool(moving.all()):
-            keep = moving.nonzero().squeeze(1)
-            act, w, e2, Ra, ta, sv = act[keep], w[keep], e2[keep], Ra[keep], ta[keep], sv[keep]
-            sp = _index_problems(sp, keep)
-            if len(act) == 0:
-                break
-        enough = w.sum(1) >= 6
-        if use_epnp and r == 0:
-            ug, Xg, wg = _gather_inliers(sp.u, sp.X, w, sp.rkey, max_points)
-            ep = solve_epnp(ug, Xg, sp.K, weights=wg)
-            e2e = _errors(ep.R_m2c.unsqueeze(1), ep.t_m2c.unsqueeze(1), sp.u, sp.X, sp.K)
-            qe = pose_quality(e2e, sp.pixels, tau, sv)[:, 0]
-            take = ep.valid & enough & (qe > qb[act])
-            Ra = torch.where(take[:, None, None], ep.R_m2c, Ra)
-            ta = torch.where(take[:, None], ep.t_m2c, ta)
-        Rl, tl = _lm_on_inliers(Ra, ta, sp.u, sp.X, sp.K, w, sp.rkey, iterations, max_points)
-        fine = enough & torch.isfinite(Rl).all(-1).all(-1) & torch.isfinite(tl).all(-1)
-        Rc[act] = torch.where(fine[:, None, None], Rl, Ra)
-        tc[act] = torch.where(fine[:, None], tl, ta)
+            wc = _coherent_inliers(cand if every else _index_problems(cand, rows), cm, e2c, wc, tau, tau_d,
+                                   graph_weight)
+        return wc * (wc.sum(1, keepdim=True) >= 6)
+
+    lm = refine_pose_lm(R0, t0, cand.u, cand.X, p.K, iterations=iterations, reselect=select)
+    fine = torch.isfinite(lm.R_m2c).all(-1).all(-1) & torch.isfinite(lm.t_m2c).all(-1)
+    Rc = torch.where(fine[:, None, None], lm.R_m2c, R0)
+    tc = torch.where(fine[:, None], lm.t_m2c, t0)
     e2 = _errors(Rc.unsqueeze(1), tc.unsqueeze(1), p.u, p.X, p.K)
     qc = pose_quality(e2, p.pixels, tau, valid)[:, 0]
-    take = qc >= accept_ratio * qb
-    return (torch.where(take[:, None, None], Rc, Rb), torch.where(take[:, None], tc, tb), torch.where(take, qc, qb))
+    take = qc >= accept_ratio * q
+    return (torch.where(take[:, None, None], Rc, R), torch.where(take[:, None], tc, t), torch.where(take, qc, q))
 
 
 def _coherent_inliers(p: _Problems, valid: torch.Tensor, e2: torch.Tensor, w: torch.Tensor, tau: float,
@@ -558,7 +572,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
                      tau_d: float, max_iterations: int, sampler: str, prosac_start_fraction: float,
                      prosac_blend_fraction: float, chunk_iterations: int, candidates_per_chunk: int,
                      local_optimization: str, lo_iterations: int, spatial_coherence_weight: float,
-                     refine_rounds: int, refine_iterations: int, lo_max_points: int,
+                     refine_iterations: int, lo_max_points: int,
                      refine_tau_px: float | None, refine_max_points: int | None,
                      p3p_dtype: torch.dtype | None, gen: torch.Generator):
     B = valid.shape[0]
@@ -621,7 +635,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         if local_optimization != "none" and improved.any():
             li = improved.nonzero().squeeze(1)
             lp = _index_problems(sp, li)
-            Rl, tl, ql = _refine(lp, sv[li], Rr[li], tr[li], qr[li], tau, lo_iterations, 3, False, graph_w,
+            Rl, tl, ql = _refine(lp, sv[li], Rr[li], tr[li], qr[li], tau, lo_iterations, False, graph_w,
                                  tau_d, 1.0 + 1e-9, max_points=lo_max_points)
             Rr[li], tr[li], qr[li] = Rl, tl, ql
         R_best[ridx], t_best[ridx], q_best[ridx] = Rr, tr, qr
@@ -639,9 +653,8 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
     if has.any():
         hi = has.nonzero().squeeze(1)
         hp = _index_problems(p, hi)
-        Rf, tf, qf = _refine(hp, valid[hi], R_best[hi], t_best[hi], q_best[hi], tau, refine_rounds,
-                             refine_iterations, True, graph_w, tau_d, 0.9, max_points=refine_max_points,
-                             tau_select=refine_tau_px)
+        Rf, tf, qf = _refine(hp, valid[hi], R_best[hi], t_best[hi], q_best[hi], tau, refine_iterations,
+                             True, graph_w, tau_d, 0.9, max_points=refine_max_points, tau_select=refine_tau_px)
         R_best[hi], t_best[hi], q_best[hi] = Rf, tf, qf
     return _SearchState(R_best, t_best, q_best, iters)
 
@@ -671,7 +684,7 @@ def _index_problems(p: _Problems, idx: torch.Tensor) -> _Problems:
 
 
 def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, found: torch.Tensor,
-                        tau: float, rounds: int, iterations: int) -> None:
+                        tau: float, rounds: int, iterations: int = 3) -> None:
     """PEARL-like step: every pixel goes to the found instance that explains it best; each instance is refit by
     LM on its own pixels. Modifies R and t in place."""
     multi = found.sum(1) >= 2
@@ -683,7 +696,7 @@ def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: t
     Rs, ts, fs = R[idx], t[idx], found[idx]
     I = Rs.shape[1]
     pi, ii = fs.nonzero(as_tuple=True)  # the found instances: problem (row of idx) and slot
-    uf, Xf, Kf, kf = u[pi], X[pi], K[pi], p.rkey[idx[pi]]
+    uf, Xf, Kf = u[pi], X[pi], K[pi]
     inf = torch.full_like(u[..., 0], float("inf")).unsqueeze(1)
     for _ in range(rounds):
         e2 = torch.where(fs.unsqueeze(-1) & v.unsqueeze(1), _errors(Rs, ts, u, X, K), inf)
@@ -694,7 +707,7 @@ def _reassign_and_refit(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: t
         mine = torch.gather(owner, 1, pixels.index).unsqueeze(1) == torch.arange(I, device=u.device).view(1, I, 1)
         best_c = torch.gather(best_pix, 2, pixels.index.unsqueeze(1).expand_as(e2))
         w = ((e2 <= best_c) & (e2 < tau * tau) & mine).to(e2.dtype)[pi, ii]  # (found, N)
-        Rn, tn = _lm_on_inliers(Rs[pi, ii], ts[pi, ii], uf, Xf, Kf, w, kf, iterations, None)
+        Rn, tn = _lm_on_inliers(Rs[pi, ii], ts[pi, ii], uf, Xf, Kf, w, iterations)
         fine = (w.sum(-1) >= 6) & torch.isfinite(Rn).all(-1).all(-1) & torch.isfinite(tn).all(-1)
         Rs[pi, ii] = torch.where(fine[:, None, None], Rn, Rs[pi, ii])
         ts[pi, ii] = torch.where(fine[:, None], tn, ts[pi, ii])

@@ -5,14 +5,17 @@ hold our small Rodrigues map to, which is written out here because it runs once 
 dispatch cost of its many small ops dominated on CPU). Each pose of a batch is
 refined on its own weighted correspondences (weight 0 masks a correspondence out), with a left-multiplied
 rotation increment ``R <- exp([w]x) R``, ``t <- t + dt``, the damping adapted per pose (a step is kept only when it
-lowers that pose's cost), optionally with Huber weights re-computed at every iteration (IRLS). The loop works on
-component-major points (*, 3, N), so every coordinate is a contiguous row (1.7x faster on CPU than (*, N, 3)).
+lowers that pose's cost), optionally with Huber weights re-computed at every iteration (IRLS) or with the weights
+re-selected from the current errors by the caller (the inlier re-selection of the RANSAC refinement, one loop
+instead of rounds of selection and LM). Each pose stops on its own and the batch shrinks to the poses still moving.
+The loop works on component-major points (B, 3, N), so every coordinate is a contiguous row (1.7x faster on CPU
+than (B, N, 3)).
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -105,18 +108,26 @@ def reprojection_errors(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: tor
 
 def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Tensor, points_3d: torch.Tensor,
                    K: torch.Tensor, weights: torch.Tensor | None = None, iterations: int = 10,
-                   huber_px: float | None = None, damping: float = 1e-3) -> RefinedPose:
+                   huber_px: float | None = None, damping: float = 1e-3,
+                   reselect: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> RefinedPose:
     """Minimise ``sum_i w_i rho(|proj(R x_i + t) - u_i|)`` per pose by Levenberg-Marquardt.
+
+    Each pose stops on its own, once an accepted step lowers its cost by less than a relative ``8 eps`` (1e-9 at
+    least) or two steps in a row fail (and, with ``reselect``, its weights no longer change); the batch shrinks to
+    the poses still moving, so that a few slow poses do not keep the whole batch iterating.
 
     Args:
         R_m2c, t_m2c: initial poses (model to camera, mm).
         points_2d: pixels (OpenCV centres); points_3d: model points (mm).
         K: intrinsics per pose.
         weights: non-negative weights per correspondence; 0 excludes it. Default all ones.
-        iterations: at most this many LM iterations (each one linear solve per pose); stops early once no pose
-            improves by more than a relative 1e-9.
+        iterations: at most this many LM iterations (each one linear solve per pose).
         huber_px: if given, Huber loss with this scale (IRLS); otherwise plain least squares.
         damping: initial LM damping, relative to each diagonal entry of the normal equations.
+        reselect: if given, ``reselect(e2, rows)`` maps the squared reprojection errors (b, N) at the current
+            poses (+inf behind the camera) of the poses ``rows`` (b,) (indices into the flattened batch) to their
+            new weights, before the first iteration and after every one: the correspondences refined follow the
+            pose (inlier re-selection). ``weights`` is then unused.
 
     Shape:
         - R_m2c: (*, 3, 3), t_m2c: (*, 3), points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3),
@@ -126,26 +137,35 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
     check_shape(R_m2c, "R_m2c", "* 3 3")
     check_shape(t_m2c, "t_m2c", "* 3")
     weights = check_correspondences(points_2d, points_3d, K, weights)
-    dtype = R_m2c.dtype
-    R, t = R_m2c.clone(), t_m2c.clone()
-    w0 = torch.where(torch.isfinite(weights), weights, torch.zeros_like(weights)).clamp_min(0)
-    p2 = torch.nan_to_num(points_2d)
-    p3 = torch.nan_to_num(points_3d)
+    dtype, device = R_m2c.dtype, R_m2c.device
+    lead = torch.broadcast_shapes(R_m2c.shape[:-2], t_m2c.shape[:-1], points_2d.shape[:-2], K.shape[:-2],
+                                  weights.shape[:-1])
+    N = points_2d.shape[-2]
 
-    # Component-major layout: points (*, 3, N), pixels u and v (*, N), so each coordinate is a contiguous row.
-    p3T, pu, pv = _component_major(p2, p3)
-    fx, fy, s = K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 1, None]
+    def flat(x, *tail):
+        return x.expand(*lead, *tail).reshape(-1, *tail)
 
-    def residuals(R, t):
-        return _residuals(R, t, p3T, pu, pv, K)
+    R, t, K = flat(R_m2c, 3, 3).clone(), flat(t_m2c, 3).clone(), flat(K, 3, 3)
+    w0 = flat(torch.where(torch.isfinite(weights), weights, torch.zeros_like(weights)).clamp_min(0), N)
+    # Component-major layout: points (B, 3, N), pixels u and v (B, N), so each coordinate is a contiguous row.
+    p3T, pu, pv = _component_major(flat(torch.nan_to_num(points_2d), N, 2), flat(torch.nan_to_num(points_3d), N, 3))
+    B = R.shape[0]
+    rtol = max(1e-9, 8 * torch.finfo(dtype).eps)
+    R_out, t_out = R.clone(), t.clone()
+    rows = torch.arange(B, device=device)  # the poses still iterating, as indices into the flattened batch
 
-    def robust_weights(ru, rv):
+    def select(ru, rv, P, rows):
+        e2 = ru * ru + rv * rv
+        w = reselect(torch.where(P[:, 2] > 0, e2, torch.full_like(e2, float("inf"))), rows)
+        return torch.where(torch.isfinite(w), w, torch.zeros_like(w)).clamp_min(0)
+
+    def robust_weights(w0, ru, rv):
         if huber_px is None:
             return w0
         n = (ru * ru + rv * rv).sqrt()
         return w0 * torch.where(n <= huber_px, torch.ones_like(n), huber_px / n.clamp_min(1e-12))
 
-    def cost_of(ru, rv):
+    def cost_of(w0, ru, rv):
         e2 = ru * ru + rv * rv
         if huber_px is None:
             return (w0 * e2).sum(-1)
@@ -153,19 +173,24 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         rho = torch.where(n <= huber_px, e2, 2 * huber_px * n - huber_px ** 2)
         return (w0 * rho).sum(-1)
 
-    ru, rv, P, iz = residuals(R, t)
-    cost = cost_of(ru, rv)
-    lam = torch.full(cost.shape, damping, dtype=dtype, device=R.device)
+    ru, rv, P, iz = _residuals(R, t, p3T, pu, pv, K)
+    if reselect is not None:
+        w0 = select(ru, rv, P, rows)
+    cost = cost_of(w0, ru, rv)
+    cost_out = cost.clone()
+    lam = torch.full_like(cost, damping)
+    failed = torch.zeros_like(cost, dtype=torch.bool)
     for _ in range(iterations):
-        w = robust_weights(ru, rv)
-        x, y = P[..., 0, :], P[..., 1, :]
+        w = robust_weights(w0, ru, rv)
+        fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
+        x, y = P[:, 0], P[:, 1]
         # Rows a (for u) and b (for v) of d(u, v)/dP for the pinhole model, P = R x + t the camera point; with
         # q = R x, dP/dw = -[q]x, so the rotation part of a row c is q x c, the translation part is c itself.
         a0, a1, a2 = fx * iz, s * iz, -(fx * x + s * y) * iz * iz
         b1, b2 = fy * iz, -fy * y * iz * iz
         q = P - t.unsqueeze(-1)
-        q0, q1, q2 = q[..., 0, :], q[..., 1, :], q[..., 2, :]
-        Ju = torch.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0, a0, a1, a2], -2)  # (*, 6, N)
+        q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
+        Ju = torch.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0, a0, a1, a2], -2)  # (B, 6, N)
         Jv = torch.stack([q1 * b2 - q2 * b1, -q0 * b2, q0 * b1, torch.zeros_like(b1), b1, b2], -2)
         Juw, Jvw = Ju * w.unsqueeze(-2), Jv * w.unsqueeze(-2)
         H = Juw @ Ju.transpose(-1, -2) + Jvw @ Jv.transpose(-1, -2)
@@ -176,20 +201,35 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         Hd = H + torch.diag_embed(lam.unsqueeze(-1) * diag + 1e-9 * diag.amax(-1, keepdim=True) + 1e-12)
         delta = -torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1)
         delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
-        Rn = rodrigues(delta[..., :3]) @ R
-        tn = t + delta[..., 3:]
-        run, rvn, Pn, izn = residuals(Rn, tn)
-        cn = cost_of(run, rvn)
+        Rn = rodrigues(delta[:, :3]) @ R
+        tn = t + delta[:, 3:]
+        run, rvn, Pn, izn = _residuals(Rn, tn, p3T, pu, pv, K)
+        cn = cost_of(w0, run, rvn)
         better = (cn < cost) & torch.isfinite(cn)
-        R = torch.where(better[..., None, None], Rn, R)
-        t = torch.where(better[..., None], tn, t)
+        going = (better & (cost - cn > rtol * cost)) | (~better & ~failed)
+        failed = ~better
+        R = torch.where(better[:, None, None], Rn, R)
+        t = torch.where(better[:, None], tn, t)
         lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e9)
-        # Converged everywhere (no pose gains more than a relative 1e-9): further iterations change nothing.
-        if not bool((better & (cost - cn > 1e-9 * cost)).any()):
-            cost = torch.where(better, cn, cost)
-            break
         cost = torch.where(better, cn, cost)
         b = better.unsqueeze(-1)
         ru, rv, iz = torch.where(b, run, ru), torch.where(b, rvn, rv), torch.where(b, izn, iz)
         P = torch.where(b.unsqueeze(-1), Pn, P)
-    return RefinedPose(R, t, cost)
+        if reselect is not None:
+            w1 = select(ru, rv, P, rows)
+            changed = (w1 != w0).any(-1)
+            going |= changed
+            failed &= ~changed
+            w0 = w1
+            cost = torch.where(changed, cost_of(w0, ru, rv), cost)
+        n_going = int(going.sum())
+        if n_going == 0:
+            break
+        if 2 * n_going <= len(rows):
+            # Most poses are done: carry on with the others only.
+            R_out[rows], t_out[rows], cost_out[rows] = R, t, cost
+            k = going.nonzero().squeeze(1)
+            rows, R, t, K, p3T, pu, pv, w0, lam, cost, failed, ru, rv, P, iz = (
+                x[k] for x in (rows, R, t, K, p3T, pu, pv, w0, lam, cost, failed, ru, rv, P, iz))
+    R_out[rows], t_out[rows], cost_out[rows] = R, t, cost
+    return RefinedPose(R_out.view(*lead, 3, 3), t_out.view(*lead, 3), cost_out.view(lead))

@@ -77,3 +77,46 @@ def test_rodrigues_matches_kornia(dtype):
     w = torch.randn(50, 3, dtype=dtype, generator=torch.Generator().manual_seed(0))
     w[:5] *= 1e-8  # near zero
     torch.testing.assert_close(rodrigues(w), axis_angle_to_rotation_matrix(w), atol=1e-5, rtol=1e-5)
+
+
+def test_lm_poses_stop_on_their_own():
+    """Poses that converge early leave the batch: each result equals the pose refined alone."""
+    U, X, poses = _batch(6, 40, seed=11)
+    kw = dict(dtype=torch.float64)
+    R0 = torch.tensor(np.array([p[0] for p in poses]), **kw)
+    t0 = torch.tensor(np.array([p[1] for p in poses]), **kw)
+    t0[:3] += torch.tensor([20.0, -10.0, 80.0], **kw)  # far: these need more iterations than the others
+    K = torch.tensor(K_VGA, **kw).expand(6, 3, 3)
+    Ut, Xt = torch.tensor(U, **kw), torch.tensor(X, **kw)
+    batch = refine_pose_lm(R0, t0, Ut, Xt, K, iterations=30)
+    for i in range(6):
+        alone = refine_pose_lm(R0[i:i + 1], t0[i:i + 1], Ut[i:i + 1], Xt[i:i + 1], K[i:i + 1], iterations=30)
+        torch.testing.assert_close(batch.R_m2c[i], alone.R_m2c[0], atol=1e-7, rtol=0)
+        torch.testing.assert_close(batch.t_m2c[i], alone.t_m2c[0], atol=1e-4, rtol=0)
+        rvec, _ = cv2.Rodrigues(R0[i].numpy())
+        rvec, tvec = cv2.solvePnPRefineLM(X[i], U[i], K_VGA, None, rvec, t0[i].numpy().reshape(3, 1).copy())
+        np.testing.assert_allclose(batch.t_m2c[i].numpy(), tvec.ravel(), atol=1e-3)
+
+
+def test_lm_reselect_finds_the_inliers():
+    """With inlier re-selection from a start pose, LM ends where LM on the true inliers alone ends."""
+    U, X, poses = _batch(4, 80, seed=12)
+    rng = np.random.default_rng(13)
+    outlier = rng.random(U.shape[:2]) < 0.4
+    U = np.where(outlier[..., None], U + rng.uniform(15, 60, size=U.shape) * rng.choice([-1, 1], size=U.shape), U)
+    kw = dict(dtype=torch.float64)
+    R0 = torch.tensor(np.array([p[0] for p in poses]), **kw)
+    t0 = torch.tensor(np.array([p[1] for p in poses]), **kw) + torch.tensor([2.0, -2.0, 10.0], **kw)
+    K = torch.tensor(K_VGA, **kw).expand(4, 3, 3)
+    Ut, Xt = torch.tensor(U, **kw), torch.tensor(X, **kw)
+    calls = []
+
+    def inliers(e2, rows):
+        calls.append(rows.clone())
+        return (e2 < 8.0 ** 2).to(e2.dtype)
+
+    out = refine_pose_lm(R0, t0, Ut, Xt, K, iterations=30, reselect=inliers)
+    oracle = refine_pose_lm(R0, t0, Ut, Xt, K, weights=torch.tensor(~outlier, **kw), iterations=30)
+    torch.testing.assert_close(out.R_m2c, oracle.R_m2c, atol=1e-8, rtol=0)
+    torch.testing.assert_close(out.t_m2c, oracle.t_m2c, atol=1e-5, rtol=0)
+    assert len(calls) >= 2 and calls[0].tolist() == [0, 1, 2, 3]
