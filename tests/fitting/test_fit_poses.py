@@ -101,6 +101,42 @@ def test_single_instance_recovered(device, dtype):
         assert 0 < res.score[i, 0] <= 1 and res.num_inliers[i, 0] >= 100
 
 
+def test_refined_pose_is_least_squares_on_the_true_inliers():
+    """The final refinement re-selects its inliers: it ends at OpenCV's least-squares pose on the correspondences
+    within the threshold of the true pose (one per pixel)."""
+    import cv2
+
+    rng = np.random.default_rng(21)
+    probs = [make_problem(rng, outlier_frac=f, noise_px=1.0) for f in (0.2, 0.5)]
+    (u, X, c, pix, K), v = _batch(probs, torch.float64, "cpu")
+    res = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v)
+    assert res.found.all()
+    for i, (uv, xyz, pid, _, poses) in enumerate(probs):
+        R, t = poses[0]
+        e = np.linalg.norm(project(R, t, xyz) - uv, axis=1)
+        best = np.array([e[j] <= e[pid == pid[j]].min() for j in range(len(e))])
+        inl = best & (e < 6.0)
+        rvec, tvec = cv2.Rodrigues(R)[0], t.reshape(3, 1).copy()
+        _, rvec, tvec = cv2.solvePnP(xyz[inl], uv[inl], K_VGA, None, rvec, tvec, useExtrinsicGuess=True,
+                                     flags=cv2.SOLVEPNP_ITERATIVE)
+        assert _rot_err_deg(res.R_m2c[i, 0].numpy(), cv2.Rodrigues(rvec)[0]) < 0.005
+        assert np.linalg.norm(res.t_m2c[i, 0].numpy() - tvec.ravel()) < 0.05
+        assert abs(int(res.num_inliers[i, 0]) - int(inl.sum())) <= 2
+
+
+@pytest.mark.parametrize("lo", ["lsq", "graph"])
+def test_local_optimisation_variants_recover_the_pose(lo):
+    rng = np.random.default_rng(22)
+    probs = [make_problem(rng, outlier_frac=f) for f in (0.2, 0.5)]
+    (u, X, c, pix, K), v = _batch(probs, torch.float32, "cpu")
+    res = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, local_optimization=lo)
+    assert res.found.all()
+    for i, p in enumerate(probs):
+        R, t = p[4][0]
+        assert _rot_err_deg(res.R_m2c[i, 0].double().numpy(), R) < 1.0
+        assert np.linalg.norm(res.t_m2c[i, 0].double().numpy() - t) < 10.0
+
+
 @pytest.mark.parametrize("sampler", ["uniform", "prosac"])
 def test_two_instances_and_scores(sampler):
     rng = np.random.default_rng(11)
