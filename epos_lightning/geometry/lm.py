@@ -112,9 +112,10 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
                    reselect: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> RefinedPose:
     """Minimise ``sum_i w_i rho(|proj(R x_i + t) - u_i|)`` per pose by Levenberg-Marquardt.
 
-    Each pose stops on its own, once an accepted step lowers its cost by less than a relative ``8 eps`` (1e-9 at
-    least) or two steps in a row fail (and, with ``reselect``, its weights no longer change); the batch shrinks to
-    the poses still moving, so that a few slow poses do not keep the whole batch iterating.
+    A pose has converged once an accepted step lowers its cost by less than a relative ``8 eps`` (1e-9 at least) or
+    two steps in a row fail (and, with ``reselect``, its weights no longer change). Whenever at most half of the
+    batch is still moving, the converged poses leave it, so that a few slow poses do not keep the whole batch
+    iterating; the loop ends when none moves.
 
     Args:
         R_m2c, t_m2c: initial poses (model to camera, mm).
