@@ -99,7 +99,7 @@ def test_lm_poses_stop_on_their_own():
 
 
 def test_lm_reselect_finds_the_inliers():
-    """With inlier re-selection from a start pose, LM ends where LM on the true inliers alone ends."""
+    """With inlier re-selection from a start pose, LM ends where OpenCV's LM on the true inliers alone ends."""
     U, X, poses = _batch(4, 80, seed=12)
     rng = np.random.default_rng(13)
     outlier = rng.random(U.shape[:2]) < 0.4
@@ -116,7 +116,10 @@ def test_lm_reselect_finds_the_inliers():
         return (e2 < 8.0 ** 2).to(e2.dtype)
 
     out = refine_pose_lm(R0, t0, Ut, Xt, K, iterations=30, reselect=inliers)
-    oracle = refine_pose_lm(R0, t0, Ut, Xt, K, weights=torch.tensor(~outlier, **kw), iterations=30)
-    torch.testing.assert_close(out.R_m2c, oracle.R_m2c, atol=1e-8, rtol=0)
-    torch.testing.assert_close(out.t_m2c, oracle.t_m2c, atol=1e-5, rtol=0)
     assert len(calls) >= 2 and calls[0].tolist() == [0, 1, 2, 3]
+    for i in range(4):
+        keep = ~outlier[i]
+        rvec, _ = cv2.Rodrigues(R0[i].numpy())
+        rvec, tvec = cv2.solvePnPRefineLM(X[i][keep], U[i][keep], K_VGA, None, rvec, t0[i].numpy().reshape(3, 1).copy())
+        np.testing.assert_allclose(out.R_m2c[i].numpy(), cv2.Rodrigues(rvec)[0], atol=1e-6)
+        np.testing.assert_allclose(out.t_m2c[i].numpy(), tvec.ravel(), atol=1e-3)
