@@ -498,14 +498,13 @@ def _refine(p: _Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
     w = _inlier_weights(e2, p.pixels, valid, tau_s)[:, 0]
     if graph_weight is not None:
         w = _coherent_inliers(p, valid, e2[:, 0], w, tau, tau_d, graph_weight)
-    enough = w.sum(1) >= 6
     R0, t0 = R, t
     if use_epnp:
         ug, Xg, wg = _gather_inliers(p.u, p.X, w, max_points, p.rkey)
         ep = solve_epnp(ug, Xg, p.K, weights=wg)
         e2e = _errors(ep.R_m2c.unsqueeze(1), ep.t_m2c.unsqueeze(1), p.u, p.X, p.K)
         qe = pose_quality(e2e, p.pixels, tau, valid)[:, 0]
-        take = ep.valid & enough & (qe > q)
+        take = ep.valid & (w.sum(1) >= 6) & (qe > q)
         R0 = torch.where(take[:, None, None], ep.R_m2c, R)
         t0 = torch.where(take[:, None], ep.t_m2c, t)
         e2 = torch.where(take[:, None, None], e2e, e2)
