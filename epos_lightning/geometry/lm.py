@@ -155,19 +155,19 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
     R_out, t_out = R.clone(), t.clone()
     rows = torch.arange(B, device=device)  # the poses still iterating, as indices into the flattened batch
 
-    def select(ru, rv, P, rows):
-        e2 = ru * ru + rv * rv
+    # The squared residuals e2 (B, N) of the current poses are kept with ru, rv: the weights, the cost and the
+    # re-selection all read them.
+    def select(e2, P, rows):
         w = reselect(torch.where(P[:, 2] > 0, e2, torch.full_like(e2, float("inf"))), rows)
         return torch.where(torch.isfinite(w), w, torch.zeros_like(w)).clamp_min(0)
 
-    def robust_weights(w0, ru, rv):
+    def robust_weights(w0, e2):
         if huber_px is None:
             return w0
-        n = (ru * ru + rv * rv).sqrt()
+        n = e2.sqrt()
         return w0 * torch.where(n <= huber_px, torch.ones_like(n), huber_px / n.clamp_min(1e-12))
 
-    def cost_of(w0, ru, rv):
-        e2 = ru * ru + rv * rv
+    def cost_of(w0, e2):
         if huber_px is None:
             return (w0 * e2).sum(-1)
         n = e2.sqrt()
@@ -175,15 +175,16 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         return (w0 * rho).sum(-1)
 
     ru, rv, P, iz = _residuals(R, t, p3T, pu, pv, K)
+    e2 = ru * ru + rv * rv
     if reselect is not None:
-        w0 = select(ru, rv, P, rows)
-    cost = cost_of(w0, ru, rv)
+        w0 = select(e2, P, rows)
+    cost = cost_of(w0, e2)
     cost_out = cost.clone()
     lam = torch.full_like(cost, damping)
     failed = torch.zeros_like(cost, dtype=torch.bool)
+    fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
     for _ in range(iterations):
-        w = robust_weights(w0, ru, rv)
-        fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
+        w = robust_weights(w0, e2)
         x, y = P[:, 0], P[:, 1]
         # Rows a (for u) and b (for v) of d(u, v)/dP for the pinhole model, P = R x + t the camera point; with
         # q = R x, dP/dw = -[q]x, so the rotation part of a row c is q x c, the translation part is c itself.
@@ -205,7 +206,8 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         Rn = rodrigues(delta[:, :3]) @ R
         tn = t + delta[:, 3:]
         run, rvn, Pn, izn = _residuals(Rn, tn, p3T, pu, pv, K)
-        cn = cost_of(w0, run, rvn)
+        e2n = run * run + rvn * rvn
+        cn = cost_of(w0, e2n)
         better = (cn < cost) & torch.isfinite(cn)
         going = (better & (cost - cn > rtol * cost)) | (~better & ~failed)
         failed = ~better
@@ -214,15 +216,15 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e9)
         cost = torch.where(better, cn, cost)
         b = better.unsqueeze(-1)
-        ru, rv, iz = torch.where(b, run, ru), torch.where(b, rvn, rv), torch.where(b, izn, iz)
+        ru, rv, iz, e2 = (torch.where(b, xn, x) for xn, x in ((run, ru), (rvn, rv), (izn, iz), (e2n, e2)))
         P = torch.where(b.unsqueeze(-1), Pn, P)
         if reselect is not None:
-            w1 = select(ru, rv, P, rows)
+            w1 = select(e2, P, rows)
             changed = (w1 != w0).any(-1)
             going |= changed
             failed &= ~changed
             w0 = w1
-            cost = torch.where(changed, cost_of(w0, ru, rv), cost)
+            cost = torch.where(changed, cost_of(w0, e2), cost)
         n_going = int(going.sum())
         if n_going == 0:
             break
@@ -230,7 +232,7 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
             # Most poses are done: carry on with the others only.
             R_out[rows], t_out[rows], cost_out[rows] = R, t, cost
             k = going.nonzero().squeeze(1)
-            rows, R, t, K, p3T, pu, pv, w0, lam, cost, failed, ru, rv, P, iz = (
-                x[k] for x in (rows, R, t, K, p3T, pu, pv, w0, lam, cost, failed, ru, rv, P, iz))
+            rows, R, t, K, fx, fy, s, p3T, pu, pv, w0, lam, cost, failed, ru, rv, e2, P, iz = (
+                x[k] for x in (rows, R, t, K, fx, fy, s, p3T, pu, pv, w0, lam, cost, failed, ru, rv, e2, P, iz))
     R_out[rows], t_out[rows], cost_out[rows] = R, t, cost
     return RefinedPose(R_out.view(*lead, 3, 3), t_out.view(*lead, 3), cost_out.view(lead))
