@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install $(TORCH_PINS)
-	$(PY) -m pip install -e '.[test,pretrained]'
+	$(PY) -m pip install -e '.[test,pretrained,plot]'
 	touch $(STAMP)
 
 venv: $(STAMP)

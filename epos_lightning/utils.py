@@ -8,6 +8,7 @@ failing writer never leaves a half-written file behind.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -110,3 +111,8 @@ def split_extra_args(argv: list[str]) -> tuple[list[str], list[str]]:
         return list(argv), []
     i = argv.index("--")
     return list(argv[:i]), list(argv[i + 1:])
+
+
+def settings_digest(*parts: Any) -> str:
+    """A short digest of JSON-able settings: whether an artefact was made with the same ones."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]

@@ -19,8 +19,6 @@ the flags redo a step and everything after it. The extra arguments after ``--`` 
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import sys
 import time
 from pathlib import Path
@@ -30,34 +28,22 @@ import torch
 from epos_lightning.bop import BopDataset, read_results_csv
 from epos_lightning.bop.results import result_filename
 from epos_lightning.cli import run_cli
-from epos_lightning.data.synthesize import write_bop_dataset
+from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
 from epos_lightning.eval import evaluate_bop19
 from epos_lightning.lit.callbacks import BopResultsWriter
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.utils import read_json, split_extra_args, write_json_atomic
+from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 METHOD, DATASET, SPLIT = "eposlightning", "procedural", "test"
-
-# The demo's test set: 20 images of 3 to 5 objects (repeats allowed), mutual occlusion, 640x480, Kinect-like K.
-TEST_SET = dict(num_scenes=4, images_per_scene=5, instances_per_image=(3, 5), width=640, height=480,
-                distance_mm=(300.0, 600.0), seed=20261212)
-
-
-def settings_digest(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
+TEST_SET = DEMO_TEST_SET
 
 def make_test_set(root: Path, force: bool) -> bool:
     """Write the test set unless one with the same settings exists; returns whether it was (re)written."""
-    stamp = root / "demo_test_set.json"
-    digest = settings_digest(TEST_SET)
-    if not force and stamp.is_file() and read_json(stamp).get("digest") == digest:
+    t = time.perf_counter()
+    if not ensure_bop_dataset(root, procedural_objects(), force, SPLIT, **TEST_SET):
         print(f"[1/4] reusing the BOP test set in {root} (--rebuild-test-set writes it again)")
         return False
-    t = time.perf_counter()
-    write_bop_dataset(root, procedural_objects(), split=SPLIT, **TEST_SET)
-    write_json_atomic(stamp, {"digest": digest, "settings": TEST_SET})
     ds = BopDataset(root, SPLIT)
     print(f"[1/4] wrote a BOP test set to {root}: {len(ds.image_keys)} images, {len(ds.targets)} targets, "
           f"{time.perf_counter() - t:.1f} s")

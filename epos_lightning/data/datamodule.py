@@ -39,6 +39,9 @@ class EposDataModule(L.LightningDataModule):
         val_source: ``"synthetic"``, a BOP dataset folder, or None for no validation; val_split: its split.
         train_samples: synthetic images per epoch; val_samples: synthetic validation images (or a cap on BOP ones).
         objects_per_image, distance_mm: synthetic scene ranges.
+        train_crop: [width, height] of the synthetic training images: random windows of the image_width x
+            image_height frame, objects at the frame's scale and inside the window (see ``SyntheticScenes``);
+            validation and prediction see whole frames. None: whole frames.
         augment: photometric augmentation of training batches (kornia), with its strengths below.
         use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
         fragment_cache_dir: where fragments are cached (default: the ``fragments/`` folder of a prepared objects
@@ -61,12 +64,21 @@ class EposDataModule(L.LightningDataModule):
                  max_blur_sigma: float = 1.5, use_masks_visib: bool = False, max_instances: int = 16,
                  min_visib_fract: float = 0.1, seed: int = 0, fragment_cache_dir: str | None = None,
                  predict_source: str | None = None, predict_camera: str | None = None,
-                 predict_targets: dict[int, int] | None = None, backgrounds_dir: str | None = None):
+                 predict_targets: dict[int, int] | None = None, backgrounds_dir: str | None = None,
+                 train_crop: tuple[int, int] | None = None):
         super().__init__()
         if num_fragments < 1:
             raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments}")
         if batch_size < 1:
             raise ValueError(f"batch_size: expected a positive integer, got {batch_size}")
+        if train_crop is not None:
+            if train_source != "synthetic":
+                raise ValueError(f"train_crop: windows are drawn from synthetic scenes only, but train_source is "
+                                 f"{train_source!r}")
+            train_crop = tuple(int(v) for v in train_crop)
+            if len(train_crop) != 2 or not (0 < train_crop[0] <= image_width and 0 < train_crop[1] <= image_height):
+                raise ValueError(f"train_crop: expected [width, height] within the image size {image_width}x"
+                                 f"{image_height}, got {list(train_crop)}")
         self.save_hyperparameters()
         self.objects = objects
         self.object_ids = object_ids
@@ -82,6 +94,7 @@ class EposDataModule(L.LightningDataModule):
         self.min_visib_fract, self.seed = min_visib_fract, seed
         self.fragment_cache_dir = fragment_cache_dir
         self.backgrounds_dir = backgrounds_dir
+        self.train_crop = train_crop
         # Checked now, not at the first rendered sample: a bad folder fails before the model is built.
         self.backgrounds = PhotoBackgrounds(backgrounds_dir) if backgrounds_dir is not None else None
         self.predict_source, self.predict_camera = predict_source, predict_camera
@@ -145,13 +158,13 @@ class EposDataModule(L.LightningDataModule):
         return torch.stack([f.sizes for f in self.fragments])
 
     # ----- datasets -----
-    def _dataset(self, source: str, split: str, samples: int, seed: int):
+    def _dataset(self, source: str, split: str, samples: int, seed: int, crop: tuple[int, int] | None = None):
         common = dict(width=self.image_width, height=self.image_height, stride=self.stride,
                       max_instances=self.max_instances, min_visib_fract=self.min_visib_fract)
         if source == "synthetic":
             return SyntheticScenes(self.models, self.fragments, num_samples=samples,
                                    objects_per_image=self.objects_per_image, distance_mm=self.distance_mm,
-                                   seed=seed, backgrounds=self.backgrounds, **common)
+                                   seed=seed, backgrounds=self.backgrounds, crop=crop, **common)
         ds = BopScenes(source, self.models, self.fragments, split=split, use_masks_visib=self.use_masks_visib,
                        **common)
         if samples and samples < len(ds):
@@ -160,7 +173,8 @@ class EposDataModule(L.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         if stage in (None, "fit") and self.train_set is None:
-            self.train_set = self._dataset(self.train_source, self.train_split, self.train_samples, self.seed)
+            self.train_set = self._dataset(self.train_source, self.train_split, self.train_samples, self.seed,
+                                           self.train_crop)
         if stage in (None, "fit", "validate", "test") and self.val_set is None and self.val_source is not None:
             # A different seed stream keeps synthetic validation scenes apart from training scenes.
             self.val_set = self._dataset(self.val_source, self.val_split, self.val_samples, self.seed + 10_000)

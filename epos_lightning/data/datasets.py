@@ -111,20 +111,33 @@ class SyntheticScenes(_GTDataset):
         distance_mm: (min, max) camera distance of the object origins.
         focal_px: focal length; default: 572.4 px scaled to the width.
         backgrounds: photos behind the objects (:class:`PhotoBackgrounds`); None for procedural backgrounds.
+        crop: (width, height) of a window of the ``width`` x ``height`` frame: each sample is a window at a random
+            place in the frame, seen by the frame's camera (K shifted to the window), with the instances' origins
+            inside the window. The objects keep the size in pixels they have in the frame, so a network trained on
+            windows (fully convolutional) runs on whole frames, and more of each image is foreground. None: the
+            whole frame.
     """
 
     def __init__(self, models: list[ObjectModel], fragments: list[Fragments], num_samples: int = 1000,
                  width: int = 640, height: int = 480, stride: int = 4, objects_per_image: tuple[int, int] = (1, 5),
                  distance_mm: tuple[float, float] = (400.0, 1200.0), focal_px: float | None = None, seed: int = 0,
                  max_instances: int = 16, min_visib_fract: float = 0.1, repeat_objects: bool = False,
-                 backgrounds: PhotoBackgrounds | None = None):
-        super().__init__(models, fragments, width, height, stride, max_instances, min_visib_fract)
+                 backgrounds: PhotoBackgrounds | None = None, crop: tuple[int, int] | None = None):
+        if crop is not None:
+            crop = (int(crop[0]), int(crop[1]))
+            if not (0 < crop[0] <= width and 0 < crop[1] <= height):
+                raise ValueError(f"crop: expected a window of at most the image size {width}x{height}, got "
+                                 f"{crop[0]}x{crop[1]}")
+        out_w, out_h = crop if crop is not None else (width, height)
+        super().__init__(models, fragments, out_w, out_h, stride, max_instances, min_visib_fract)
+        self.frame = (int(width), int(height))
+        self.crop = crop
         if not 1 <= objects_per_image[0] <= objects_per_image[1] <= max_instances:
             raise ValueError(f"objects_per_image: need 1 <= min <= max <= max_instances, got {objects_per_image}")
         self.num_samples = int(num_samples)
         self.objects_per_image = objects_per_image
         self.distance_mm = distance_mm
-        self.K = default_intrinsics(width, height, focal_px)
+        self.K = default_intrinsics(width, height, focal_px)  # of the whole frame
         self.seed = int(seed)
         self.repeat_objects = repeat_objects
         self.backgrounds = backgrounds
@@ -137,9 +150,16 @@ class SyntheticScenes(_GTDataset):
             raise IndexError(index)
         rng = np.random.default_rng([self.seed, index])
         n = int(rng.integers(self.objects_per_image[0], self.objects_per_image[1] + 1))
-        scene = render_scene(self.renderer, rng, self.K, self.width, self.height, n, self.distance_mm,
+        K = self.K
+        if self.crop is not None:
+            x0 = int(rng.integers(0, self.frame[0] - self.width + 1))
+            y0 = int(rng.integers(0, self.frame[1] - self.height + 1))
+            K = K.copy()
+            K[0, 2] -= x0
+            K[1, 2] -= y0
+        scene = render_scene(self.renderer, rng, K, self.width, self.height, n, self.distance_mm,
                              self.repeat_objects, self.backgrounds)
-        return self._sample(scene.rgb, self.K, scene.instances, im_id=index, depth_mm=scene.depth_mm)
+        return self._sample(scene.rgb, K, scene.instances, im_id=index, depth_mm=scene.depth_mm)
 
 
 def resize_image_and_K(rgb: np.ndarray, K: np.ndarray, width: int, height: int, where: str

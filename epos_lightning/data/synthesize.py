@@ -20,9 +20,15 @@ from epos_lightning.data.scenes import PhotoBackgrounds, procedural_background, 
 from epos_lightning.objects.model import ObjectModel, save_models
 from epos_lightning.render.gt_maps import render_alone_on_large_canvas
 from epos_lightning.render.renderer import Instance, Renderer
+from epos_lightning.utils import read_json, settings_digest, write_json_atomic
 
 #: BOP19 targets keep instances at least this visible.
 MIN_VISIB_TARGET = 0.1
+
+#: The demo's test set (``make demo``, ``scripts/learning_curve.py``): 20 images of 3 to 5 objects (repeats
+#: allowed), mutual occlusion, 640x480, Kinect-like K.
+DEMO_TEST_SET = dict(num_scenes=4, images_per_scene=5, instances_per_image=(3, 5), width=640, height=480,
+                     distance_mm=(300.0, 600.0), seed=20261212)
 
 
 @dataclass
@@ -125,3 +131,18 @@ def write_bop_dataset(out_dir: str | Path, models: list[ObjectModel], num_scenes
     finally:
         renderer.delete()
     return out_dir
+
+
+def ensure_bop_dataset(out_dir: str | Path, models: list[ObjectModel], force: bool = False, split: str = "test",
+                       **settings) -> bool:
+    """:func:`write_bop_dataset` unless ``out_dir`` holds one written with the same settings (a stamp file
+    ``dataset_settings.json`` records them); returns whether it was (re)written."""
+    out_dir = Path(out_dir)
+    stamp = out_dir / "dataset_settings.json"
+    digest = settings_digest(split, [m.obj_id for m in models], settings)
+    if not force and stamp.is_file() and read_json(stamp).get("digest") == digest:
+        return False
+    stamp.unlink(missing_ok=True)
+    write_bop_dataset(out_dir, models, split=split, **settings)
+    write_json_atomic(stamp, {"digest": digest, "split": split, "settings": settings})
+    return True

@@ -4,8 +4,10 @@ It wraps :class:`~epos_lightning.model.EposNet` and :func:`~epos_lightning.model
 training and validation logs the three loss terms, the total, the learning rate and pixel metrics (object IoU,
 fragment accuracy, coordinate error in mm when fragment sizes are known, otherwise normalised), and writes image
 panels to TensorBoard every N steps. The optimiser is SGD with momentum (the authors' code), Adam or AdamW, with
-weight decay on convolution weights only and a polynomial learning-rate decay. Written by hand: the parameter
-grouping for weight decay, the batch checks, and the glue; the optimisers and ``PolynomialLR`` are torch's.
+weight decay on convolution weights only, an optional linear warm-up and a polynomial learning-rate decay to 0 at the
+end of the run: at ``max_steps``, or, with ``decay_by_time``, at the trainer's ``max_time`` when that comes first (a
+time-capped run then ends annealed whatever the machine's speed). Written by hand: the parameter grouping for weight
+decay, the schedule's factor, the batch checks, and the glue; the optimisers and ``LambdaLR`` are torch's.
 
 Batch contract (a dict): ``image`` (B,3,H,W) float in [0,1]; ``K`` (B,3,3); ``obj_label``, ``frag_label`` (B,h,w)
 int64 at h = H/4, w = W/4; ``frag_coords`` (B,h,w,3); ``gt_obj`` (B,I), ``gt_R`` (B,I,3,3), ``gt_t`` (B,I,3),
@@ -19,6 +21,7 @@ from typing import Any, Literal
 
 import torch
 from lightning.pytorch import LightningModule
+from lightning.pytorch.callbacks import Timer
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 
@@ -68,6 +71,9 @@ class EposModule(LightningModule):
         weight_decay: applied to convolution weights only (not biases, batch norm, depthwise convolutions).
         poly_power: power of the polynomial decay to 0 over ``max_steps``.
         max_steps: length of the decay; ``None`` takes the trainer's estimated number of steps.
+        warmup_steps: linear warm-up of the learning rate over the first steps (0: none).
+        decay_by_time: the decay's progress is the larger of the step fraction and the fraction of the trainer's
+            ``max_time`` spent training (no effect without ``max_time``).
         tau_a: object probability threshold of the inference path (paper: 0.1).
         log_images_every_n_steps: TensorBoard image panels every N training steps (0 disables them); validation
             logs panels of its first batch.
@@ -106,6 +112,8 @@ class EposModule(LightningModule):
         weight_decay: float = 4e-5,
         poly_power: float = 0.9,
         max_steps: int | None = None,
+        warmup_steps: int = 0,
+        decay_by_time: bool = False,
         tau_a: float = 0.1,
         log_images_every_n_steps: int = 500,
         head_mode: HeadMode = "gathered",
@@ -123,6 +131,8 @@ class EposModule(LightningModule):
             raise ValueError(f"head_mode: expected 'gathered' or 'full', got {head_mode!r}")
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps!r}")
+        if warmup_steps < 0:
+            raise ValueError(f"warmup_steps: expected a non-negative integer, got {warmup_steps!r}")
         self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
         self.net = EposNet(num_objects, num_fragments, backbone=backbone, weights=backbone_weights,
                            freeze_bn=freeze_bn, frozen_stages=frozen_stages, bn_momentum=bn_momentum,
@@ -438,5 +448,26 @@ class EposModule(LightningModule):
             if not math.isfinite(total) or total < 1:
                 raise ValueError("max_steps: cannot infer the length of the poly decay from the trainer; "
                                  "set model.max_steps or trainer.max_steps")
-        sched = torch.optim.lr_scheduler.PolynomialLR(opt, total_iters=int(total), power=hp.poly_power)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: self.lr_factor(step, int(total)))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+    def lr_factor(self, step: int, total: int) -> float:
+        """The learning rate of ``step`` relative to ``lr``: linear warm-up, then ``(1 - progress) ** poly_power``
+        with progress the step fraction (or the spent fraction of ``max_time``, whichever is larger, with
+        ``decay_by_time``)."""
+        hp = self.hparams
+        progress = step / total
+        if hp.decay_by_time:
+            progress = max(progress, self._time_fraction())
+        warm = min(1.0, (step + 1) / hp.warmup_steps) if hp.warmup_steps else 1.0
+        return warm * max(0.0, 1.0 - progress) ** hp.poly_power
+
+    def _time_fraction(self) -> float:
+        """The fraction of the trainer's ``max_time`` spent training so far (0 without one)."""
+        trainer = self._trainer
+        timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None) if trainer is not None else None
+        remaining = timer.time_remaining("train") if timer is not None else None
+        if remaining is None:
+            return 0.0
+        elapsed = timer.time_elapsed("train")
+        return min(1.0, elapsed / max(elapsed + remaining, 1e-9))

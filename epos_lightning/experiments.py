@@ -1,0 +1,148 @@
+"""Training runs measured on a test set: the steps shared by ``scripts/learning_curve.py`` and
+``scripts/efficiency_study.py``.
+
+:func:`train_for` trains a config for a given training time (``epos fit`` through the CLI, checkpoints at chosen
+steps, a resume checkpoint every few minutes and at the end); :func:`score_checkpoints` scores checkpoints on a BOP
+test set by BOP19 AR and the error breakdown's pixel metrics. Written by hand: the glue; training is Lightning's,
+scoring is ``eval``'s.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+from lightning.pytorch import Callback
+from lightning.pytorch.callbacks import Timer
+
+from epos_lightning.cli import run_cli
+from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
+from epos_lightning.eval.breakdown import Breakdown, breakdown_rows, load_weights
+from epos_lightning.utils import write_json_atomic
+
+#: The columns of a scored checkpoint.
+CURVE_COLUMNS = ["step", "images", "train_minutes", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc",
+                 "correct_share_median"]
+
+
+def curve_steps(first: int, horizon: int) -> list[int]:
+    """``first * 2^k`` up to ``horizon``."""
+    steps, s = [], first
+    while s <= horizon:
+        steps.append(s)
+        s *= 2
+    return steps
+
+
+def _train_seconds(trainer) -> float:
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    return float(timer.time_elapsed("train")) if timer is not None else float("nan")
+
+
+def _save(trainer, path: Path) -> None:
+    """A checkpoint written atomically (a killed sitting leaves the previous one intact)."""
+    tmp = path.with_name(path.name + ".tmp")
+    trainer.save_checkpoint(tmp)
+    if trainer.is_global_zero:
+        os.replace(tmp, path)
+
+
+class CurveCheckpoints(Callback):
+    """Saves ``step_XXXXXXX.ckpt`` at the curve's steps (with its training time in ``step_XXXXXXX.json``), and
+    ``resume.ckpt`` every ``save_minutes`` and at the end of training."""
+
+    def __init__(self, dirpath: Path, steps: list[int], save_minutes: float):
+        self.dirpath, self.steps, self.save_seconds = Path(dirpath), set(steps), 60.0 * save_minutes
+        self._last_save = time.monotonic()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if step in self.steps:
+            _save(trainer, self.dirpath / f"step_{step:07d}.ckpt")
+            write_json_atomic(self.dirpath / f"step_{step:07d}.json",
+                              {"step": step, "train_seconds": _train_seconds(trainer)})
+        if time.monotonic() - self._last_save > self.save_seconds:
+            self.resume_checkpoint(trainer)
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        self.resume_checkpoint(trainer)
+
+    def resume_checkpoint(self, trainer) -> None:
+        _save(trainer, self.dirpath / "resume.ckpt")
+        write_json_atomic(self.dirpath / "resume.json",
+                          {"step": trainer.global_step, "train_seconds": _train_seconds(trainer)})
+        self._last_save = time.monotonic()
+
+
+def _hms(seconds: float) -> str:
+    s = int(math.ceil(seconds))
+    return f"{s // 86400:02d}:{s % 86400 // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def train_for(config: str, out: Path, extra: list[str], budget_s: float, horizon: int, steps: list[int] = (),
+              resume: Path | None = None, trained_s: float = 0.0, save_minutes: float = 10.0,
+              decay_by_time: bool = False) -> Path:
+    """``epos fit`` of ``config`` + ``extra`` until ``trained_s + budget_s`` seconds of training time (the trainer's
+    ``max_time``, restored from ``resume``) or ``horizon`` steps, without validation; checkpoints in
+    ``out/checkpoints`` (:class:`CurveCheckpoints`). The learning-rate schedule runs over ``horizon`` steps, or
+    with ``decay_by_time`` ends at the time budget when that comes first. Returns the final checkpoint."""
+    ckpt_dir = out / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    args = ["-c", config, "--trainer.logger.init_args.save_dir", str(out), "--trainer.max_steps", str(horizon),
+            "--trainer.max_time", _hms(trained_s + budget_s), "--trainer.limit_val_batches", "0",
+            "--model.decay_by_time", str(decay_by_time).lower(), *extra]
+    cli = run_cli(args, run=False)
+    dm = cli.datamodule
+    dm.train_samples = horizon * dm.batch_size * cli.trainer.world_size  # one epoch: no scene is seen twice
+    cli.trainer.callbacks.append(CurveCheckpoints(ckpt_dir, steps, save_minutes))
+    print(f"training {cli.model.hparams.backbone} for {budget_s / 60:.1f} min of training time"
+          + (f", resuming {resume}" if resume else "") + f"; TensorBoard: tensorboard --logdir {out}")
+    cli.trainer.fit(cli.model, datamodule=dm, ckpt_path=str(resume) if resume else None)
+    return ckpt_dir / "resume.ckpt"
+
+
+def score_checkpoints(config: str, extra: list[str], dataset: Path, ckpts: list[tuple[int, Path, float]]
+                      ) -> list[dict]:
+    """Scores of each (step, checkpoint, training seconds) on the BOP dataset's test split, one row of
+    :data:`CURVE_COLUMNS` each: BOP19 ARs and, over all targets, the breakdown's IoU, fragment accuracy and median
+    share of correct correspondences (``epos_lightning.eval.breakdown``)."""
+    if not ckpts:
+        return []
+    cli = run_cli(["-c", config, *extra, "--trainer.logger=false", "--data.val_source", str(dataset),
+                   "--data.val_split", "test", "--data.predict_source", str(dataset)], run=False)
+    module, dm = cli.model, cli.datamodule
+    loader = dm.predict_dataloader()
+    bop = loader.dataset.bop
+    with_depth = all(bop.has_depth(k) for k in loader.dataset.keys)
+    evaluator = Bop19Evaluator(dm.models, im_width=dm.image_width,
+                               error_types=("vsd", "mssd", "mspd") if with_depth else ("mssd", "mspd"))
+    notes = [] if with_depth else [NOTE_VSD_NEEDS_DEPTH]
+    rows = []
+    try:
+        for step, path, seconds in ckpts:
+            t = time.perf_counter()
+            load_weights(module, path)
+            module.eval()
+            acc = Breakdown(module, evaluator, dm.stride, 4.0, oracle=False, overlays=False)
+            for batch in loader:
+                acc.add(batch)
+            net, _ = acc.scores(notes)
+            everything = next(r for r in breakdown_rows(acc, net, None) if r["label"] == "all")
+            scores = net.to_dict()
+            row = {"step": step, "images": step * dm.batch_size, "train_minutes": seconds / 60.0,
+                   "ar": scores.get("ar"), "ar_vsd": scores.get("ar_vsd"), "ar_mssd": scores.get("ar_mssd"),
+                   "ar_mspd": scores.get("ar_mspd"), "obj_iou": everything["iou"],
+                   "frag_acc": everything["frag_acc"], "correct_share_median": everything["correct_share_median"]}
+            rows.append(row)
+            print(f"  step {step}: " + ", ".join(f"{k} {format_value(row[k])}" for k in CURVE_COLUMNS[2:])
+                  + f" ({time.perf_counter() - t:.0f} s)", flush=True)
+    finally:
+        evaluator.close()
+    return rows
+
+
+def format_value(v) -> str:
+    """A score with 4 decimals, or n/a."""
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"

@@ -1,0 +1,137 @@
+"""What the network learns in a fixed training time: one lever at a time against the demo recipe.
+
+    python scripts/efficiency_study.py --minutes 5 [--out outputs/study] [--config configs/demo.yaml]
+                                       [--only NAME [NAME ...]] [--list] [--variant NAME='--arg value ...']
+
+Every variant is ``--config`` plus a few ``epos fit`` arguments (:data:`VARIANTS`, or your own with ``--variant``),
+trained for ``--minutes`` of training time with the learning rate decayed to 0 at that time (``decay_by_time``, so
+a faster step gets more steps of the same schedule), then scored on the demo's test set (BOP19 AR and the error
+breakdown's object IoU, fragment accuracy and median share of correct correspondences). Run it on an otherwise
+quiet machine, one variant after the other; the results go to ``OUT/study.csv`` (a variant already there with the
+same settings is not run again) and the table is printed at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import shlex
+import shutil
+import sys
+from pathlib import Path
+
+from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
+from epos_lightning.experiments import CURVE_COLUMNS, format_value, score_checkpoints, train_for
+from epos_lightning.objects.procedural import procedural_objects
+from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_text_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+TEST_SET = DEMO_TEST_SET
+#: Long enough never to end a run before its time does.
+HORIZON_STEPS = 1_000_000
+
+#: The levers, each changed alone against the config (names say what changed).
+VARIANTS: dict[str, list[str]] = {
+    "baseline": [],
+    "crop 160x128": ["--data.train_crop", "[160, 128]"],
+    "crop 160x128, batch 8": ["--data.train_crop", "[160, 128]", "--data.batch_size", "8"],
+    "crop 224x160, batch 8": ["--data.train_crop", "[224, 160]", "--data.batch_size", "8"],
+    "crop 160x128, batch 8, 1-3 objects": ["--data.train_crop", "[160, 128]", "--data.batch_size", "8",
+                                           "--data.objects_per_image", "[1, 3]"],
+    "lr 3e-3": ["--model.lr", "0.003"],
+    "lr 3e-4": ["--model.lr", "0.0003"],
+    "warm-up 100 steps": ["--model.warmup_steps", "100"],
+    "batch 8": ["--data.batch_size", "8"],
+    "1 rendering worker": ["--data.num_workers", "1"],
+    "lambda2 30": ["--model.lambda2", "30"],
+    "no augmentation": ["--data.augment", "false"],
+    "frozen stages 2": ["--model.frozen_stages", "2"],
+    "mobilenet_v3_large": ["--model.backbone", "mobilenet_v3_large", "--model.backbone_weights", "null"],
+    "efficientnet_lite1": ["--model.backbone", "efficientnet_lite1"],
+}
+COLUMNS = ["variant", "arguments", "minutes", "steps", *CURVE_COLUMNS[1:], "digest"]
+
+
+def read_table(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_table(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    write_text_atomic(path, buf.getvalue())
+
+
+def run_variant(name: str, args: list[str], config: str, out: Path, minutes: float, dataset: Path) -> dict:
+    run_dir = out / name.replace(" ", "_").replace(",", "")
+    shutil.rmtree(run_dir, ignore_errors=True)  # a run cut short earlier starts again
+    ckpt = train_for(config, run_dir, args, 60.0 * minutes, HORIZON_STEPS, decay_by_time=True)
+    info = read_json(ckpt.with_suffix(".json"))
+    row = score_checkpoints(config, args, dataset, [(info["step"], ckpt, info["train_seconds"])])[0]
+    return {"variant": name, "arguments": shlex.join(args), "minutes": f"{minutes:g}", "steps": info["step"],
+            **{k: row[k] if isinstance(row[k], int) else format_value(row[k]) for k in CURVE_COLUMNS[1:]}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    own, extra = split_extra_args(argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--minutes", type=float, default=5.0, help="training time of each variant")
+    p.add_argument("--out", type=Path, default=ROOT / "outputs" / "study")
+    p.add_argument("--config", default=str(ROOT / "configs" / "demo.yaml"))
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run these variants only")
+    p.add_argument("--variant", action="append", default=[], metavar="NAME=ARGS",
+                   help="an extra variant: a name and its epos fit arguments")
+    p.add_argument("--list", action="store_true", help="print the variants and exit")
+    a = p.parse_args(own)
+    variants = dict(VARIANTS)
+    for v in a.variant:
+        name, sep, args = v.partition("=")
+        if not sep or not name.strip():
+            p.error(f"--variant: expected NAME='--arg value ...', got {v!r}")
+        variants[name.strip()] = shlex.split(args)
+    if a.list:
+        for name, args in variants.items():
+            print(f"{name}: {shlex.join(args)}")
+        return 0
+    if not a.minutes > 0:
+        p.error(f"--minutes: expected a positive training time, got {a.minutes}")
+    if not Path(a.config).is_file():
+        p.error(f"--config: {a.config}: file not found")
+    unknown = [n for n in a.only or [] if n not in variants]
+    if unknown:
+        p.error(f"--only: unknown variants {unknown} (see --list)")
+    sys.argv[1:] = []  # LightningCLI gets its arguments from us
+    out = a.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = out / "procedural_bop"
+    ensure_bop_dataset(dataset, procedural_objects(), **TEST_SET)
+    table_path = out / "study.csv"
+    rows = read_table(table_path)
+    config_text = Path(a.config).read_text()
+    for name in a.only or list(variants):
+        args = [*variants[name], *extra]
+        digest = settings_digest(config_text, args, a.minutes, TEST_SET)
+        if any(r["variant"] == name and r["digest"] == digest for r in rows):
+            print(f"{name}: measured already")
+            continue
+        print(f"=== {name}: {shlex.join(args) or '(the config as it is)'}, {a.minutes:g} min", flush=True)
+        row = run_variant(name, args, a.config, out, a.minutes, dataset) | {"digest": digest}
+        rows = [r for r in rows if r["variant"] != name] + [row]
+        write_table(table_path, rows)
+    keys = ["steps", "images", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc", "correct_share_median"]
+    print("| variant | " + " | ".join(keys) + " |\n|---|" + "---:|" * len(keys))
+    for r in rows:
+        print(f"| {r['variant']} | " + " | ".join(str(r[k]) for k in keys) + " |")
+    print(f"wrote {table_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
