@@ -24,7 +24,7 @@ from epos_lightning.utils import write_json_atomic
 
 #: The columns of a scored checkpoint.
 CURVE_COLUMNS = ["step", "images", "train_minutes", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc",
-                 "correct_share_median"]
+                 "correct_share_median", "fit_s_per_image"]
 
 
 def curve_steps(first: int, horizon: int) -> list[int]:
@@ -134,7 +134,8 @@ def score_checkpoints(config: str, extra: list[str], dataset: Path, ckpts: list[
             row = {"step": step, "images": step * dm.batch_size, "train_minutes": seconds / 60.0,
                    "ar": scores.get("ar"), "ar_vsd": scores.get("ar_vsd"), "ar_mssd": scores.get("ar_mssd"),
                    "ar_mspd": scores.get("ar_mspd"), "obj_iou": everything["iou"],
-                   "frag_acc": everything["frag_acc"], "correct_share_median": everything["correct_share_median"]}
+                   "frag_acc": everything["frag_acc"], "correct_share_median": everything["correct_share_median"],
+                   "fit_s_per_image": acc.seconds["fitting"] / max(acc.images, 1)}
             rows.append(row)
             print(f"  step {step}: " + ", ".join(f"{k} {format_value(row[k])}" for k in CURVE_COLUMNS[2:])
                   + f" ({time.perf_counter() - t:.0f} s)", flush=True)

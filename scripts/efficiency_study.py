@@ -31,24 +31,27 @@ TEST_SET = DEMO_TEST_SET
 #: Long enough never to end a run before its time does.
 HORIZON_STEPS = 1_000_000
 
+WINDOWS = ["--data.train_crop", "[160, 128]", "--data.crops_per_image", "4"]
 #: The levers, each changed alone against the config (names say what changed).
 VARIANTS: dict[str, list[str]] = {
     "baseline": [],
-    "crop 160x128": ["--data.train_crop", "[160, 128]"],
-    "crop 160x128, batch 8": ["--data.train_crop", "[160, 128]", "--data.batch_size", "8"],
-    "crop 224x160, batch 8": ["--data.train_crop", "[224, 160]", "--data.batch_size", "8"],
-    "crop 160x128, batch 8, 1-3 objects": ["--data.train_crop", "[160, 128]", "--data.batch_size", "8",
-                                           "--data.objects_per_image", "[1, 3]"],
+    "windows 160x128 x4, batch 8": [*WINDOWS, "--data.batch_size", "8"],
+    "windows 160x128 x4, batch 16": [*WINDOWS, "--data.batch_size", "16"],
+    "windows 160x128 x2, batch 8": ["--data.train_crop", "[160, 128]", "--data.crops_per_image", "2",
+                                    "--data.batch_size", "8"],
+    "windows, batch 8, lambda2 30": [*WINDOWS, "--data.batch_size", "8", "--model.lambda2", "30"],
+    "windows, batch 8, lr 3e-3": [*WINDOWS, "--data.batch_size", "8", "--model.lr", "0.003"],
+    "windows, batch 8, frozen batch norm": [*WINDOWS, "--data.batch_size", "8", "--model.freeze_bn", "true"],
+    "windows, batch 8, warm-up 100": [*WINDOWS, "--data.batch_size", "8", "--model.warmup_steps", "100"],
+    "windows, batch 8, 1 worker": [*WINDOWS, "--data.batch_size", "8", "--data.num_workers", "1"],
     "lr 3e-3": ["--model.lr", "0.003"],
-    "lr 3e-4": ["--model.lr", "0.0003"],
-    "warm-up 100 steps": ["--model.warmup_steps", "100"],
     "batch 8": ["--data.batch_size", "8"],
-    "1 rendering worker": ["--data.num_workers", "1"],
     "lambda2 30": ["--model.lambda2", "30"],
     "no augmentation": ["--data.augment", "false"],
     "frozen stages 2": ["--model.frozen_stages", "2"],
-    "mobilenet_v3_large": ["--model.backbone", "mobilenet_v3_large", "--model.backbone_weights", "null"],
     "efficientnet_lite1": ["--model.backbone", "efficientnet_lite1"],
+    "mobilenet_v3_large (no pretrained weights)": ["--model.backbone", "mobilenet_v3_large",
+                                                   "--model.backbone_weights", "null"],
 }
 COLUMNS = ["variant", "arguments", "minutes", "steps", *CURVE_COLUMNS[1:], "digest"]
 

@@ -17,7 +17,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from epos_lightning.data.augment import PhotometricAugmentation
-from epos_lightning.data.datasets import BopScenes, ImageFolder, SyntheticScenes
+from epos_lightning.data.datasets import BopScenes, ImageFolder, SceneGroupedSampler, SyntheticScenes
 from epos_lightning.data.scenes import PhotoBackgrounds
 from epos_lightning.objects.fragments import Fragments, load_or_compute_fragments
 from epos_lightning.objects.model import ObjectModel, load_models
@@ -39,9 +39,9 @@ class EposDataModule(L.LightningDataModule):
         val_source: ``"synthetic"``, a BOP dataset folder, or None for no validation; val_split: its split.
         train_samples: synthetic images per epoch; val_samples: synthetic validation images (or a cap on BOP ones).
         objects_per_image, distance_mm: synthetic scene ranges.
-        train_crop: [width, height] of the synthetic training images: random windows of the image_width x
-            image_height frame, objects at the frame's scale and inside the window (see ``SyntheticScenes``);
-            validation and prediction see whole frames. None: whole frames.
+        train_crop: [width, height] of the synthetic training images: windows around the objects of scenes rendered
+            at image_width x image_height, ``crops_per_image`` per scene (see ``SyntheticScenes``); validation and
+            prediction see whole frames. None: whole frames.
         augment: photometric augmentation of training batches (kornia), with its strengths below.
         use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
         fragment_cache_dir: where fragments are cached (default: the ``fragments/`` folder of a prepared objects
@@ -65,17 +65,23 @@ class EposDataModule(L.LightningDataModule):
                  min_visib_fract: float = 0.1, seed: int = 0, fragment_cache_dir: str | None = None,
                  predict_source: str | None = None, predict_camera: str | None = None,
                  predict_targets: dict[int, int] | None = None, backgrounds_dir: str | None = None,
-                 train_crop: tuple[int, int] | None = None):
+                 train_crop: tuple[int, int] | None = None, crops_per_image: int = 1):
         super().__init__()
         if num_fragments < 1:
             raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments}")
         if batch_size < 1:
             raise ValueError(f"batch_size: expected a positive integer, got {batch_size}")
+        if crops_per_image < 1 or (crops_per_image > 1 and train_crop is None):
+            raise ValueError(f"crops_per_image: expected 1, or a positive integer with train_crop, got "
+                             f"{crops_per_image}")
         if train_crop is not None:
             if train_source != "synthetic":
                 raise ValueError(f"train_crop: windows are drawn from synthetic scenes only, but train_source is "
                                  f"{train_source!r}")
             train_crop = tuple(int(v) for v in train_crop)
+            if len(train_crop) == 2 and (train_crop[0] % stride or train_crop[1] % stride):
+                raise ValueError(f"train_crop: the sides must be multiples of the stride {stride}, got "
+                                 f"{list(train_crop)}")
             if len(train_crop) != 2 or not (0 < train_crop[0] <= image_width and 0 < train_crop[1] <= image_height):
                 raise ValueError(f"train_crop: expected [width, height] within the image size {image_width}x"
                                  f"{image_height}, got {list(train_crop)}")
@@ -94,7 +100,7 @@ class EposDataModule(L.LightningDataModule):
         self.min_visib_fract, self.seed = min_visib_fract, seed
         self.fragment_cache_dir = fragment_cache_dir
         self.backgrounds_dir = backgrounds_dir
-        self.train_crop = train_crop
+        self.train_crop, self.crops_per_image = train_crop, int(crops_per_image)
         # Checked now, not at the first rendered sample: a bad folder fails before the model is built.
         self.backgrounds = PhotoBackgrounds(backgrounds_dir) if backgrounds_dir is not None else None
         self.predict_source, self.predict_camera = predict_source, predict_camera
@@ -158,13 +164,15 @@ class EposDataModule(L.LightningDataModule):
         return torch.stack([f.sizes for f in self.fragments])
 
     # ----- datasets -----
-    def _dataset(self, source: str, split: str, samples: int, seed: int, crop: tuple[int, int] | None = None):
+    def _dataset(self, source: str, split: str, samples: int, seed: int, crop: tuple[int, int] | None = None,
+                 crops_per_image: int = 1):
         common = dict(width=self.image_width, height=self.image_height, stride=self.stride,
                       max_instances=self.max_instances, min_visib_fract=self.min_visib_fract)
         if source == "synthetic":
             return SyntheticScenes(self.models, self.fragments, num_samples=samples,
                                    objects_per_image=self.objects_per_image, distance_mm=self.distance_mm,
-                                   seed=seed, backgrounds=self.backgrounds, crop=crop, **common)
+                                   seed=seed, backgrounds=self.backgrounds, crop=crop,
+                                   crops_per_image=crops_per_image, **common)
         ds = BopScenes(source, self.models, self.fragments, split=split, use_masks_visib=self.use_masks_visib,
                        **common)
         if samples and samples < len(ds):
@@ -174,7 +182,7 @@ class EposDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if stage in (None, "fit") and self.train_set is None:
             self.train_set = self._dataset(self.train_source, self.train_split, self.train_samples, self.seed,
-                                           self.train_crop)
+                                           self.train_crop, self.crops_per_image)
         if stage in (None, "fit", "validate", "test") and self.val_set is None and self.val_source is not None:
             # A different seed stream keeps synthetic validation scenes apart from training scenes.
             self.val_set = self._dataset(self.val_source, self.val_split, self.val_samples, self.seed + 10_000)
@@ -182,9 +190,12 @@ class EposDataModule(L.LightningDataModule):
     def _loader(self, ds, shuffle: bool) -> DataLoader:
         # Workers are spawned, not forked: a process that already holds a GL context (the main process renders
         # pose overlays) makes forked workers hang when they open their own.
-        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, num_workers=self.num_workers,
+        sampler, drop_last = None, shuffle and len(ds) >= self.batch_size
+        if shuffle and getattr(ds, "crops_per_image", 1) > 1:  # the windows of a scene stay together
+            sampler, shuffle = SceneGroupedSampler(len(ds), ds.crops_per_image, self.seed), False
+        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, sampler=sampler,
+                          num_workers=self.num_workers, drop_last=drop_last,
                           persistent_workers=self.persistent_workers, pin_memory=torch.cuda.is_available(),
-                          drop_last=shuffle and len(ds) >= self.batch_size,
                           multiprocessing_context="spawn" if self.num_workers > 0 else None)
 
     def train_dataloader(self) -> DataLoader:

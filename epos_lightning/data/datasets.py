@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from epos_lightning.bop import io
 from epos_lightning.bop.dataset import BopDataset, ImageKey
@@ -111,27 +111,31 @@ class SyntheticScenes(_GTDataset):
         distance_mm: (min, max) camera distance of the object origins.
         focal_px: focal length; default: 572.4 px scaled to the width.
         backgrounds: photos behind the objects (:class:`PhotoBackgrounds`); None for procedural backgrounds.
-        crop: (width, height) of a window of the ``width`` x ``height`` frame: each sample is a window at a random
-            place in the frame, seen by the frame's camera (K shifted to the window), with the instances' origins
-            inside the window. The objects keep the size in pixels they have in the frame, so a network trained on
-            windows (fully convolutional) runs on whole frames, and more of each image is foreground. None: the
-            whole frame.
+        crop: (width, height) of training windows: each scene is rendered whole (``width`` x ``height``) and
+            ``crops_per_image`` windows are cut from it, each centred (with a jitter of a quarter of its size) on a
+            random foreground cell, at offsets that are multiples of the stride, with K shifted to the window. The
+            objects keep their size in pixels, so a network trained on windows (fully convolutional) runs on whole
+            frames; more of each window is foreground, and one render serves several windows. Samples
+            ``k * crops_per_image .. + crops_per_image - 1`` are the windows of scene ``k`` (the last rendered
+            scene is kept, so keep them together: :class:`SceneGroupedSampler`). None: whole frames.
     """
 
     def __init__(self, models: list[ObjectModel], fragments: list[Fragments], num_samples: int = 1000,
                  width: int = 640, height: int = 480, stride: int = 4, objects_per_image: tuple[int, int] = (1, 5),
                  distance_mm: tuple[float, float] = (400.0, 1200.0), focal_px: float | None = None, seed: int = 0,
                  max_instances: int = 16, min_visib_fract: float = 0.1, repeat_objects: bool = False,
-                 backgrounds: PhotoBackgrounds | None = None, crop: tuple[int, int] | None = None):
+                 backgrounds: PhotoBackgrounds | None = None, crop: tuple[int, int] | None = None,
+                 crops_per_image: int = 1):
+        super().__init__(models, fragments, width, height, stride, max_instances, min_visib_fract)
         if crop is not None:
             crop = (int(crop[0]), int(crop[1]))
-            if not (0 < crop[0] <= width and 0 < crop[1] <= height):
-                raise ValueError(f"crop: expected a window of at most the image size {width}x{height}, got "
-                                 f"{crop[0]}x{crop[1]}")
-        out_w, out_h = crop if crop is not None else (width, height)
-        super().__init__(models, fragments, out_w, out_h, stride, max_instances, min_visib_fract)
-        self.frame = (int(width), int(height))
-        self.crop = crop
+            if not (0 < crop[0] <= width and 0 < crop[1] <= height) or crop[0] % stride or crop[1] % stride:
+                raise ValueError(f"crop: expected a window within the image size {width}x{height} whose sides are "
+                                 f"multiples of the stride {stride}, got {crop[0]}x{crop[1]}")
+        if crops_per_image < 1:
+            raise ValueError(f"crops_per_image: expected a positive integer, got {crops_per_image}")
+        self.crop, self.crops_per_image = crop, int(crops_per_image) if crop is not None else 1
+        self._scene: tuple[int, dict] | None = None  # the last rendered scene (index, sample) of this process
         if not 1 <= objects_per_image[0] <= objects_per_image[1] <= max_instances:
             raise ValueError(f"objects_per_image: need 1 <= min <= max <= max_instances, got {objects_per_image}")
         self.num_samples = int(num_samples)
@@ -148,18 +152,60 @@ class SyntheticScenes(_GTDataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not 0 <= index < self.num_samples:
             raise IndexError(index)
-        rng = np.random.default_rng([self.seed, index])
+        if self.crop is None:
+            return self.scene(index)
+        k, j = divmod(index, self.crops_per_image)
+        if self._scene is None or self._scene[0] != k:
+            self._scene = (k, self.scene(k))
+        return self.window(self._scene[1], np.random.default_rng([self.seed, k, j, 1]))
+
+    def scene(self, k: int) -> dict[str, torch.Tensor]:
+        """The whole rendered scene ``k``."""
+        rng = np.random.default_rng([self.seed, k])
         n = int(rng.integers(self.objects_per_image[0], self.objects_per_image[1] + 1))
-        K = self.K
-        if self.crop is not None:
-            x0 = int(rng.integers(0, self.frame[0] - self.width + 1))
-            y0 = int(rng.integers(0, self.frame[1] - self.height + 1))
-            K = K.copy()
-            K[0, 2] -= x0
-            K[1, 2] -= y0
-        scene = render_scene(self.renderer, rng, K, self.width, self.height, n, self.distance_mm,
+        scene = render_scene(self.renderer, rng, self.K, self.width, self.height, n, self.distance_mm,
                              self.repeat_objects, self.backgrounds)
-        return self._sample(scene.rgb, K, scene.instances, im_id=index, depth_mm=scene.depth_mm)
+        return self._sample(scene.rgb, self.K, scene.instances, im_id=k, depth_mm=scene.depth_mm)
+
+    def window(self, sample: dict[str, torch.Tensor], rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """A ``crop`` window of a whole-scene sample around a random foreground cell (see ``crop``)."""
+        (cw, ch), s = self.crop, self.stride
+        fg = (sample["obj_label"] > 0).nonzero().numpy()
+        if len(fg):
+            i, j = fg[rng.integers(len(fg))]
+            u, v = s * j + (s - 1) / 2.0, s * i + (s - 1) / 2.0
+        else:
+            u, v = rng.uniform(0, self.width), rng.uniform(0, self.height)
+        u, v = u + rng.uniform(-0.25, 0.25) * cw, v + rng.uniform(-0.25, 0.25) * ch
+        c0 = int(np.clip(np.round((u - cw / 2) / s), 0, (self.width - cw) // s))
+        r0 = int(np.clip(np.round((v - ch / 2) / s), 0, (self.height - ch) // s))
+        x0, y0, cells = s * c0, s * r0, (slice(r0, r0 + ch // s), slice(c0, c0 + cw // s))
+        out = dict(sample)
+        out["image"] = sample["image"][:, y0:y0 + ch, x0:x0 + cw].clone()
+        out["depth_mm"] = sample["depth_mm"][y0:y0 + ch, x0:x0 + cw].clone()
+        for key in ("obj_label", "frag_label", "frag_coords"):
+            out[key] = sample[key][cells].clone()
+        out["K"] = sample["K"].clone()
+        out["K"][0, 2] -= x0
+        out["K"][1, 2] -= y0
+        return out
+
+
+class SceneGroupedSampler(Sampler[int]):
+    """Shuffles whole groups of ``group`` consecutive indices (the windows of one scene of
+    :class:`SyntheticScenes`), a new order every epoch, so that one render serves a group."""
+
+    def __init__(self, num_samples: int, group: int, seed: int = 0):
+        self.num_samples, self.group, self.seed, self.epoch = int(num_samples), int(group), int(seed), 0
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed + self.epoch)
+        self.epoch += 1
+        for k in torch.randperm(-(-self.num_samples // self.group), generator=g).tolist():
+            yield from range(k * self.group, min((k + 1) * self.group, self.num_samples))
 
 
 def resize_image_and_K(rgb: np.ndarray, K: np.ndarray, width: int, height: int, where: str

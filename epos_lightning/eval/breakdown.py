@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -81,12 +82,15 @@ class Breakdown:
         self.target_share: list[tuple[int, float]] = []  # (object index, correct / all correspondences) per target
         self.records, self.oracle_records, self.panels = [], [], []
         self.images = 0
+        self.seconds = {"network": 0.0, "correspondences": 0.0, "fitting": 0.0}  # of the network's estimates
 
     @torch.no_grad()
     def add(self, batch: dict) -> None:
         module, hp = self.module, self.module.hparams
         images, K = batch["image"], batch["K"]
-        outs = network_outputs(module.net, images, batch["obj_label"], hp.tau_a)
+        t = time.perf_counter()
+        outs = network_outputs(module.net, images, batch["obj_label"], hp.tau_a)  # both paths: a bound on the time
+        self.seconds["network"] += time.perf_counter() - t
         counts = pixel_counts(outs.gt, batch["obj_label"], batch["frag_label"])
         self.pixels = counts if self.pixels is None else self.pixels + counts
         centers, sizes = module.fragment_centers_mm, module.fragment_sizes_mm
@@ -108,6 +112,8 @@ class Breakdown:
                 total = int(check.per_object_total[b, k])
                 self.target_share.append((k, int(check.per_object_correct[b, k]) / total if total else 0.0))
         est = module.pose_estimator(FixedOutputNet(outs.infer, hp.tau_a))(images, K, targets)
+        self.seconds["correspondences"] += est.times.correspondences
+        self.seconds["fitting"] += est.times.fitting
         cpu = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         self.records += module.pose_records(self.evaluator, cpu, est, targets)
         if self.oracle:

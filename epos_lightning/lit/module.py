@@ -85,6 +85,8 @@ class EposModule(LightningModule):
         tau_b: relative fragment threshold of the correspondences (paper: 0.5).
         pose_max_correspondences: cap per (image, object), highest confidence first (None: no cap).
         fit_max_iterations: tau_i of the fitter (paper: 400).
+        fit_options: other keyword arguments of ``fitting.fit_poses`` (e.g. ``{confidence: 0.99}`` for adaptive
+            termination, ``{sampler: prosac}``).
         use_regression: 3D points of the correspondences from the regressed fragment coordinates (the method);
             ``False`` takes the fragment centres instead (the paper's ablation, Tab. 3).
     """
@@ -122,6 +124,7 @@ class EposModule(LightningModule):
         tau_b: float = 0.5,
         pose_max_correspondences: int | None = 4000,
         fit_max_iterations: int = 400,
+        fit_options: dict[str, Any] | None = None,
         use_regression: bool = True,
     ):
         super().__init__()
@@ -408,7 +411,8 @@ class EposModule(LightningModule):
         hp = self.hparams
         return PoseEstimator(self.net if net is None else net, self.fragment_centers_mm, self.fragment_sizes_mm,
                              tau_a=hp.tau_a, tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
-                             max_iterations=hp.fit_max_iterations, use_regression=hp.use_regression)
+                             max_iterations=hp.fit_max_iterations, use_regression=hp.use_regression,
+                             fit_options=hp.get("fit_options"))
 
     def _log_panels(self, batch, out: EposSparseOutput, metrics: PixelMetrics, stage: str) -> None:
         if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:

@@ -3,6 +3,7 @@ resize rule (stride 4 on the half-size image equals stride 8 on the original), L
 
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
@@ -141,3 +142,67 @@ def test_bop_targets_come_from_the_targets_file(lmo_dev):
                 if (t["scene_id"], t["im_id"]) == (key.scene_id, key.im_id)}
     got = {models[k].obj_id: int(c) for k, c in enumerate(s["target_counts"].tolist()) if c > 0}
     assert got == expected and expected
+
+
+def test_crop_windows_are_slices_of_the_whole_scene(objects, monkeypatch):
+    """A training window is the slice of the whole scene's sample at a stride-aligned offset, with K shifted; the
+    oracle for its labels is the renderer itself, run on the window with that K. One render serves the windows of
+    a scene, and they are more foreground than the scene."""
+    models, frags = objects
+    kw = dict(num_samples=12, width=160, height=120, objects_per_image=(2, 4), distance_mm=(300, 600), seed=5)
+    whole = SyntheticScenes(models, frags, **kw)
+    ds = SyntheticScenes(models, frags, crop=(64, 48), crops_per_image=3, **kw)
+    renders = []
+    scene = ds.scene
+    monkeypatch.setattr(ds, "scene", lambda k: renders.append(k) or scene(k))
+    fg_window, fg_whole = [], []
+    for index in range(12):
+        w, s = ds[index], whole[index // 3]
+        assert w["image"].shape == (3, 48, 64) and w["obj_label"].shape == (12, 16)
+        x0, y0 = (s["K"][:2, 2] - w["K"][:2, 2]).tolist()
+        assert x0 % 4 == 0 and y0 % 4 == 0 and 0 <= x0 <= 160 - 64 and 0 <= y0 <= 120 - 48
+        x0, y0 = int(x0), int(y0)
+        assert torch.equal(w["image"], s["image"][:, y0:y0 + 48, x0:x0 + 64])
+        assert torch.equal(w["obj_label"], s["obj_label"][y0 // 4:y0 // 4 + 12, x0 // 4:x0 // 4 + 16])
+        assert torch.equal(w["gt_R"], s["gt_R"]) and torch.equal(w["gt_t"], s["gt_t"])
+        n = int(s["gt_valid"].sum())
+        insts = [Instance(int(s["gt_obj"][k]), s["gt_R"][k].double().numpy(), s["gt_t"][k].double().numpy())
+                 for k in range(n)]
+        direct = render_gt_maps(ds.renderer, w["K"].double().numpy(), insts, frags, 64, 48, 4,
+                                visib_fract=s["gt_visib"][:n].numpy())
+        assert (direct.obj_label == w["obj_label"]).float().mean() > 0.99  # float32 poses may flip boundary cells
+        assert (direct.frag_label == w["frag_label"])[direct.obj_label > 0].float().mean() > 0.99
+        fg_window.append(float((w["obj_label"] > 0).float().mean()))
+        fg_whole.append(float((s["obj_label"] > 0).float().mean()))
+    assert renders == [0, 1, 2, 3]  # one render per scene
+    assert np.mean(fg_window) > 1.5 * np.mean(fg_whole)
+    with pytest.raises(ValueError, match="crop"):
+        SyntheticScenes(models, frags, width=160, height=120, crop=(200, 48))
+    with pytest.raises(ValueError, match="crop"):
+        SyntheticScenes(models, frags, width=160, height=120, crop=(62, 48))
+
+
+def test_scene_grouped_sampler_keeps_windows_together():
+    from epos_lightning.data.datasets import SceneGroupedSampler
+
+    sampler = SceneGroupedSampler(10, 3, seed=1)
+    first, second = list(sampler), list(sampler)
+    for order in (first, second):
+        assert sorted(order) == list(range(10))
+        starts = [k for k in order if k % 3 == 0]
+        for k in starts:  # each group's indices follow each other
+            i = order.index(k)
+            assert order[i:i + min(3, 10 - k)] == list(range(k, min(k + 3, 10)))
+    assert first != second  # a new order every epoch
+
+
+def test_datamodule_train_crop(tmp_path):
+    dm = EposDataModule(image_width=160, image_height=120, num_fragments=8, train_samples=4, val_samples=2,
+                        batch_size=2, num_workers=0, fragment_cache_dir=str(tmp_path), train_crop=[64, 48],
+                        crops_per_image=2)
+    assert next(iter(dm.train_dataloader()))["image"].shape == (2, 3, 48, 64)
+    assert next(iter(dm.val_dataloader()))["image"].shape == (2, 3, 120, 160)  # validation sees whole frames
+    for bad in (dict(train_crop=[64, 480]), dict(train_crop=[64, 46]), dict(crops_per_image=2),
+                dict(train_crop=[64, 48], train_source="/data/bop/lmo")):
+        with pytest.raises(ValueError, match="train_crop|crops_per_image"):
+            EposDataModule(image_width=160, image_height=120, **bad)

@@ -117,6 +117,31 @@ def test_weight_decay_groups_and_poly_schedule():
     assert isinstance(_module(optimizer="adam", max_steps=5).configure_optimizers()["optimizer"], torch.optim.Adam)
 
 
+def test_warm_up_then_poly_decay_ending_at_the_time_budget(monkeypatch):
+    """Warm-up is linear to lr; with decay_by_time the decay's progress is the spent share of the trainer's
+    max_time when that is ahead of the step count (the run then ends annealed whatever its speed)."""
+    from types import SimpleNamespace
+
+    from lightning.pytorch.callbacks import Timer
+
+    model = _module(max_steps=100, lr=1e-3, warmup_steps=4, poly_power=1.0, optimizer="adam")
+    assert [model.lr_factor(k, 100) for k in range(4)] == pytest.approx([0.25, 0.5 * 0.99, 0.75 * 0.98, 0.97])
+    assert model.lr_factor(50, 100) == pytest.approx(0.5)
+    timer = Timer(duration=100.0)
+    monkeypatch.setattr(timer, "time_elapsed", lambda stage="train": 80.0)
+    timed = _module(max_steps=100, lr=1e-3, poly_power=1.0, decay_by_time=True)
+    timed._trainer = SimpleNamespace(callbacks=[timer])
+    assert timed.lr_factor(10, 100) == pytest.approx(0.2)  # 80 % of the time spent, 10 % of the steps
+    assert timed.lr_factor(90, 100) == pytest.approx(0.1)  # the steps are ahead
+    model._trainer = SimpleNamespace(callbacks=[timer])
+    assert model.lr_factor(10, 100) == pytest.approx(0.9)  # decay_by_time off: steps only
+    untimed = _module(max_steps=100, lr=1e-3, poly_power=1.0, decay_by_time=True)
+    untimed._trainer = SimpleNamespace(callbacks=[Timer(duration=None)])
+    assert untimed.lr_factor(10, 100) == pytest.approx(0.9)  # no max_time: steps only
+    with pytest.raises(ValueError, match="warmup_steps"):
+        _module(warmup_steps=-1)
+
+
 def test_bad_arguments_and_batch():
     with pytest.raises(ValueError, match="optimizer"):
         _module(optimizer="rmsprop")

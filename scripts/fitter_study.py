@@ -1,0 +1,102 @@
+"""The fitter's side of a trained network: AR against the hypothesis budget and the correspondence settings.
+
+    python scripts/fitter_study.py --ckpt CKPT [--config configs/demo.yaml] [--out outputs/fitter_study]
+                                   [--dataset DIR] [--only NAME [NAME ...]] [--list] [-- extra epos arguments]
+
+One checkpoint, scored on the demo's test set (or ``--dataset``) with each variant's inference settings
+(:data:`VARIANTS`: the fitter's ``max_iterations``, adaptive termination, tau_a, tau_b, the cap on
+correspondences per (image, object), confidence-ordered sampling), by BOP19 AR, AR_VSD, AR_MSSD, AR_MSPD and the
+fitting seconds per image. The network's outputs are the same in every variant; only what is done with them
+changes. Writes ``OUT/fitter_study.csv`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import shlex
+import sys
+from pathlib import Path
+
+from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
+from epos_lightning.experiments import format_value, score_checkpoints
+from epos_lightning.objects.procedural import procedural_objects
+from epos_lightning.utils import split_extra_args, write_text_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+TEST_SET = DEMO_TEST_SET
+
+#: Inference settings, each changed alone against the config's (names say what changed).
+VARIANTS: dict[str, list[str]] = {
+    "config": [],
+    "400 iterations": ["--model.fit_max_iterations", "400"],
+    "1000 iterations": ["--model.fit_max_iterations", "1000"],
+    "1600 iterations": ["--model.fit_max_iterations", "1600"],
+    "4000 iterations": ["--model.fit_max_iterations", "4000"],
+    "4000 iterations, adaptive 0.99": ["--model.fit_max_iterations", "4000", "--model.fit_options",
+                                       "{confidence: 0.99}"],
+    "tau_a 0.05": ["--model.tau_a", "0.05"],
+    "tau_a 0.2": ["--model.tau_a", "0.2"],
+    "tau_b 0.3": ["--model.tau_b", "0.3"],
+    "tau_b 0.7": ["--model.tau_b", "0.7"],
+    "cap 1000 correspondences": ["--model.pose_max_correspondences", "1000"],
+    "no cap": ["--model.pose_max_correspondences", "null"],
+    "confidence-ordered sampling": ["--model.fit_options", "{sampler: prosac}"],
+}
+COLUMNS = ["variant", "arguments", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "fit_s_per_image"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    own, extra = split_extra_args(argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--ckpt", type=Path, help="the trained model (a Lightning checkpoint)")
+    p.add_argument("--config", default=str(ROOT / "configs" / "demo.yaml"))
+    p.add_argument("--out", type=Path, default=ROOT / "outputs" / "fitter_study")
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="a BOP dataset with a 'test' split (default: the demo's test set, written to OUT)")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run these variants only")
+    p.add_argument("--list", action="store_true", help="print the variants and exit")
+    a = p.parse_args(own)
+    if a.list:
+        for name, args in VARIANTS.items():
+            print(f"{name}: {shlex.join(args)}")
+        return 0
+    if a.ckpt is None or not a.ckpt.is_file():
+        p.error(f"--ckpt: {a.ckpt}: file not found")
+    if not Path(a.config).is_file():
+        p.error(f"--config: {a.config}: file not found")
+    unknown = [n for n in a.only or [] if n not in VARIANTS]
+    if unknown:
+        p.error(f"--only: unknown variants {unknown} (see --list)")
+    if a.dataset is not None and not (a.dataset / "test").is_dir():
+        p.error(f"--dataset: {a.dataset / 'test'}: no such folder (a BOP dataset with a 'test' split)")
+    sys.argv[1:] = []  # LightningCLI gets its arguments from us
+    out = a.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = a.dataset.resolve() if a.dataset is not None else out / "procedural_bop"
+    if a.dataset is None:
+        ensure_bop_dataset(dataset, procedural_objects(), **TEST_SET)
+    rows = []
+    for name in a.only or list(VARIANTS):
+        args = [*extra, *VARIANTS[name]]
+        print(f"=== {name}: {shlex.join(args) or '(the config as it is)'}", flush=True)
+        r = score_checkpoints(a.config, args, dataset, [(0, a.ckpt, 0.0)])[0]
+        rows.append({"variant": name, "arguments": shlex.join(VARIANTS[name]),
+                     **{k: format_value(r[k]) for k in COLUMNS[2:]}})
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+        write_text_atomic(out / "fitter_study.csv", buf.getvalue())
+    print(f"checkpoint {a.ckpt}, {dataset / 'test'}")
+    print("| variant | " + " | ".join(COLUMNS[2:]) + " |\n|---|" + "---:|" * (len(COLUMNS) - 2))
+    for r in rows:
+        print(f"| {r['variant']} | " + " | ".join(r[k] for k in COLUMNS[2:]) + " |")
+    print(f"wrote {out / 'fitter_study.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

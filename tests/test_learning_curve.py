@@ -1,0 +1,77 @@
+"""``scripts/learning_curve.py`` on a tiny budget: checkpoints at doubling steps, one CSV row and one plot point each,
+a second sitting (``--resume``) continues the same run where it stopped, and mismatched settings are refused;
+``scripts/efficiency_study.py`` trains and scores its variants and skips those measured already."""
+
+import csv
+import json
+import sys
+
+import pytest
+from PIL import Image
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+pytestmark = pytest.mark.render
+
+SMALL_TEST_SET = dict(num_scenes=1, images_per_scene=2, width=160, height=120, distance_mm=(250.0, 400.0))
+
+
+def tiny(tmp_path):
+    return ["--", "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
+            "--data.batch_size", "2", "--data.num_workers", "0", "--model.fit_max_iterations", "30",
+            "--data.fragment_cache_dir", str(tmp_path / "cache"), "--trainer.log_every_n_steps", "1",
+            "--trainer.callbacks", "[]"]
+
+
+def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script):
+    lc = load_script("learning_curve")
+    monkeypatch.setattr(lc, "TEST_SET", dict(lc.TEST_SET, **SMALL_TEST_SET))
+    monkeypatch.setattr(sys, "argv", ["learning_curve.py"])
+    out = tmp_path / "curve"
+    common = ["--out", str(out), "--first-step", "1", "--horizon-steps", "32"]
+    # A budget of a few milliseconds (the trainer's clock counts whole seconds): the first sitting stops early.
+    assert lc.main([*common, "--budget-minutes", "0.0001", *tiny(tmp_path)]) == 0
+    first = lc.read_rows(out / "learning_curve.csv")
+    stopped = json.loads((out / "checkpoints" / "resume.json").read_text())["step"]
+    assert 1 <= stopped < 32
+    assert [r["step"] for r in first] == sorted({s for s in (1, 2, 4, 8, 16) if s <= stopped} | {stopped})
+    with pytest.raises(SystemExit):  # the run exists: extending it needs --resume
+        lc.main([*common, "--budget-minutes", "1", *tiny(tmp_path)])
+    with pytest.raises(SystemExit):  # other settings are another run
+        lc.main([*common, "--budget-minutes", "1", "--resume", *tiny(tmp_path), "--model.lr", "0.1"])
+    assert lc.main([*common, "--budget-minutes", "2", "--resume", *tiny(tmp_path)]) == 0
+
+    with open(out / "learning_curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    steps = [int(r["step"]) for r in rows]
+    assert set(steps) >= {1, 2, 4, 8, 16, 32} and steps == sorted(set(steps)) and steps[-1] == 32
+    minutes = [float(r["train_minutes"]) for r in rows]
+    assert minutes == sorted(minutes) and minutes[0] > 0  # one clock across both sittings
+    for r in rows:
+        assert int(r["images"]) == 2 * int(r["step"])
+        for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc", "correct_share_median"):
+            assert 0.0 <= float(r[k]) <= 1.0, k
+    with Image.open(out / "learning_curve.png") as im:
+        assert im.width > 500 and im.height > 300
+    # The second sitting started from the first one's last step, not from scratch.
+    versions = sorted((out / "lightning").iterdir())
+    assert len(versions) == 2
+    events = EventAccumulator(str(versions[1])).Reload()
+    assert min(e.step for e in events.Scalars("train/loss")) >= stopped
+
+
+def test_efficiency_study_runs_and_skips_measured_variants(tmp_path, monkeypatch, capsys, load_script):
+    study = load_script("efficiency_study")
+    monkeypatch.setattr(study, "TEST_SET", dict(study.TEST_SET, **SMALL_TEST_SET))
+    monkeypatch.setattr(sys, "argv", ["efficiency_study.py"])
+    out = tmp_path / "study"
+    args = ["--out", str(out), "--minutes", "0.05", "--variant", "crop=--data.train_crop [32, 32]",
+            "--only", "baseline", "crop", *tiny(tmp_path)]
+    assert study.main(args) == 0
+    rows = study.read_table(out / "study.csv")
+    assert [r["variant"] for r in rows] == ["baseline", "crop"] and all(int(r["steps"]) >= 1 for r in rows)
+    assert rows[1]["arguments"].startswith("--data.train_crop")
+    capsys.readouterr()
+    assert study.main(args) == 0
+    assert capsys.readouterr().out.count("measured already") == 2
+    with pytest.raises(SystemExit):
+        study.main(["--out", str(out), "--only", "nonexistent"])
