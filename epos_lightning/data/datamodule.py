@@ -41,7 +41,7 @@ class EposDataModule(L.LightningDataModule):
         objects_per_image, distance_mm: synthetic scene ranges.
         train_crop: [width, height] of the synthetic training images: windows around the objects of scenes rendered
             at image_width x image_height, ``crops_per_image`` per scene (see ``SyntheticScenes``); validation and
-            prediction see whole frames. None: whole frames.
+            prediction see whole frames. A side longer than the frame's is the frame's; None: whole frames.
         augment: photometric augmentation of training batches (kornia), with its strengths below.
         use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
         fragment_cache_dir: where fragments are cached (default: the ``fragments/`` folder of a prepared objects
@@ -79,12 +79,12 @@ class EposDataModule(L.LightningDataModule):
                 raise ValueError(f"train_crop: windows are drawn from synthetic scenes only, but train_source is "
                                  f"{train_source!r}")
             train_crop = tuple(int(v) for v in train_crop)
-            if len(train_crop) == 2 and (train_crop[0] % stride or train_crop[1] % stride):
-                raise ValueError(f"train_crop: the sides must be multiples of the stride {stride}, got "
-                                 f"{list(train_crop)}")
-            if len(train_crop) != 2 or not (0 < train_crop[0] <= image_width and 0 < train_crop[1] <= image_height):
-                raise ValueError(f"train_crop: expected [width, height] within the image size {image_width}x"
-                                 f"{image_height}, got {list(train_crop)}")
+            if len(train_crop) != 2 or min(train_crop) < 1 or train_crop[0] % stride or train_crop[1] % stride:
+                raise ValueError(f"train_crop: expected [width, height], positive multiples of the stride {stride}, "
+                                 f"got {list(train_crop)}")
+            train_crop = (min(train_crop[0], image_width), min(train_crop[1], image_height))
+            if train_crop == (image_width, image_height):  # windows as large as the frame are the frame
+                train_crop, crops_per_image = None, 1
         self.save_hyperparameters()
         self.objects = objects
         self.object_ids = object_ids

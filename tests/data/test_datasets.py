@@ -202,7 +202,10 @@ def test_datamodule_train_crop(tmp_path):
                         crops_per_image=2)
     assert next(iter(dm.train_dataloader()))["image"].shape == (2, 3, 48, 64)
     assert next(iter(dm.val_dataloader()))["image"].shape == (2, 3, 120, 160)  # validation sees whole frames
-    for bad in (dict(train_crop=[64, 480]), dict(train_crop=[64, 46]), dict(crops_per_image=2),
+    assert EposDataModule(image_width=160, image_height=120, train_crop=[64, 480]).train_crop == (64, 120)
+    whole = EposDataModule(image_width=160, image_height=120, train_crop=[320, 240], crops_per_image=4)
+    assert whole.train_crop is None and whole.crops_per_image == 1  # windows as large as the frame are the frame
+    for bad in (dict(train_crop=[64, 46]), dict(train_crop=[0, 48]), dict(crops_per_image=2),
                 dict(train_crop=[64, 48], train_source="/data/bop/lmo")):
         with pytest.raises(ValueError, match="train_crop|crops_per_image"):
             EposDataModule(image_width=160, image_height=120, **bad)
