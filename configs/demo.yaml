@@ -1,18 +1,18 @@
 # The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ (separable
 # ASPP and decoder) on an ImageNet-pretrained EfficientNet-Lite0 (output stride 16; the weights come with the
-# `pretrained` extra), CPU. `make demo` trains it for 20 minutes on 2 cores: max_time ends the run, and the learning
-# rate decays to 0 at that time (decay_by_time), whatever the machine's speed; max_steps is only an upper bound.
-# The recipe of scripts/efficiency_study.py (README, "Learning efficiency"): each scene is rendered whole at
-# 320x240 and cut into 4 training windows of 160x128 around its objects (about the size of the largest object at
-# the nearest distance, 131 px; the network sees whole frames at test time), batch norm statistics frozen (the
-# paper's setting), the coordinate loss weighted 30 instead of the paper's 100, and 1600 fitting iterations.
+# `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores: max_time is the hard cap (on a slow
+# day it stops before max_steps), and the learning rate decays to 0 at whichever of the two comes first
+# (decay_by_time), so the run ends annealed whatever the machine's speed. One epoch is the whole run (train_samples
+# = max_steps * batch_size). The fitter draws up to 1600 hypotheses per instance (the paper: 400); at this stage of
+# training few correspondences are correct, and scripts/fitter_study.py measured AR 4.2 -> 7.8 on a 20-minute
+# checkpoint for 0.04 -> 0.09 s of fitting per image (README, "The fitter's side").
 seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 2400
+  max_steps: 1000
   max_time: "00:00:20:00"
-  val_check_interval: 1000
+  val_check_interval: 500
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   logger:
@@ -37,11 +37,10 @@ trainer:
 model:
   backbone: efficientnet_lite0
   backbone_weights: imagenet
-  freeze_bn: true
+  freeze_bn: false
   optimizer: adam
   lr: 0.001
   decay_by_time: true
-  lambda2: 30.0
   fit_max_iterations: 1600
   log_images_every_n_steps: 100
   pose_validation: true
@@ -53,11 +52,9 @@ data:
   image_height: 240
   train_source: synthetic
   val_source: synthetic
-  train_crop: [160, 128]
-  crops_per_image: 4
-  train_samples: 19200
+  train_samples: 4000
   val_samples: 16
   objects_per_image: [3, 6]
   distance_mm: [250.0, 600.0]
-  batch_size: 8
+  batch_size: 4
   num_workers: 2

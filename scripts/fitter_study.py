@@ -44,7 +44,7 @@ VARIANTS: dict[str, list[str]] = {
     "no cap": ["--model.pose_max_correspondences", "null"],
     "confidence-ordered sampling": ["--model.fit_options", "{sampler: prosac}"],
 }
-COLUMNS = ["variant", "arguments", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "fit_s_per_image"]
+COLUMNS = ["variant", "arguments", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "correct_share_median", "fit_s_per_image"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -64,7 +64,7 @@ def test_efficiency_study_runs_and_skips_measured_variants(tmp_path, monkeypatch
     monkeypatch.setattr(study, "TEST_SET", dict(study.TEST_SET, **SMALL_TEST_SET))
     monkeypatch.setattr(sys, "argv", ["efficiency_study.py"])
     out = tmp_path / "study"
-    args = ["--out", str(out), "--minutes", "0.05", "--variant", "crop=--data.train_crop [32, 32]",
+    args = ["--out", str(out), "--minutes", "0.05", "--variant", "crop=--data.train_crop [32,32]",
             "--only", "baseline", "crop", *tiny(tmp_path)]
     assert study.main(args) == 0
     rows = study.read_table(out / "study.csv")

@@ -120,6 +120,7 @@ def test_weight_decay_groups_and_poly_schedule():
 def test_warm_up_then_poly_decay_ending_at_the_time_budget(monkeypatch):
     """Warm-up is linear to lr; with decay_by_time the decay's progress is the spent share of the trainer's
     max_time when that is ahead of the step count (the run then ends annealed whatever its speed)."""
+    from datetime import timedelta
     from types import SimpleNamespace
 
     from lightning.pytorch.callbacks import Timer
@@ -127,7 +128,7 @@ def test_warm_up_then_poly_decay_ending_at_the_time_budget(monkeypatch):
     model = _module(max_steps=100, lr=1e-3, warmup_steps=4, poly_power=1.0, optimizer="adam")
     assert [model.lr_factor(k, 100) for k in range(4)] == pytest.approx([0.25, 0.5 * 0.99, 0.75 * 0.98, 0.97])
     assert model.lr_factor(50, 100) == pytest.approx(0.5)
-    timer = Timer(duration=100.0)
+    timer = Timer(duration=timedelta(seconds=100))
     monkeypatch.setattr(timer, "time_elapsed", lambda stage="train": 80.0)
     timed = _module(max_steps=100, lr=1e-3, poly_power=1.0, decay_by_time=True)
     timed._trainer = SimpleNamespace(callbacks=[timer])
