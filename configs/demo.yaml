@@ -1,9 +1,7 @@
 # The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ (separable
 # ASPP and decoder) on an ImageNet-pretrained EfficientNet-Lite0 (output stride 16; the weights come with the
-# `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores: max_time is the hard cap (on a slow
-# day it stops before max_steps), and the learning rate decays to 0 at whichever of the two comes first
-# (decay_by_time), so the run ends annealed whatever the machine's speed. One epoch is the whole run (train_samples
-# = max_steps * batch_size). The fitter draws up to 1600 hypotheses per instance (the paper: 400); at this stage of
+# `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap: on a slow
+# day it stops before max_steps); one epoch is the whole run (train_samples = max_steps * batch_size). The fitter draws up to 1600 hypotheses per instance (the paper: 400); at this stage of
 # training few correspondences are correct, and scripts/fitter_study.py measured AR 4.2 -> 7.8 on a 20-minute
 # checkpoint for 0.04 -> 0.09 s of fitting per image (README, "The fitter's side").
 seed_everything: 0
@@ -40,7 +38,6 @@ model:
   freeze_bn: false
   optimizer: adam
   lr: 0.001
-  decay_by_time: true
   fit_max_iterations: 1600
   log_images_every_n_steps: 100
   pose_validation: true

@@ -1,7 +1,9 @@
 """Training and validation samples with ground-truth maps rendered on the fly.
 
 ``SyntheticScenes``: k random objects in random poses in front of the camera (mutual occlusion, random lighting,
-procedural backgrounds), a pure function of (seed, index). ``BopScenes``: images and GT poses of a BOP split, the
+procedural backgrounds), a pure function of (seed, index), either whole frames or training windows cut from them
+(``crop``; written by hand, with :class:`SceneGroupedSampler`, since torch's samplers shuffle single indices and a
+window must come from the scene its neighbours came from). ``BopScenes``: images and GT poses of a BOP split, the
 GT maps rendered from the poses (optionally intersected with BOP ``mask_visib``), images resized to the configured
 size with K adjusted. Both return the same sample dict (batch-first after collation):
 
