@@ -8,7 +8,9 @@ failing writer never leaves a half-written file behind.
 from __future__ import annotations
 
 import contextlib
+import csv
 import hashlib
+import io
 import json
 import os
 import tempfile
@@ -116,3 +118,12 @@ def split_extra_args(argv: list[str]) -> tuple[list[str], list[str]]:
 def settings_digest(*parts: Any) -> str:
     """A short digest of JSON-able settings: whether an artefact was made with the same ones."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def write_csv_atomic(path: str | os.PathLike, columns: list[str], rows: list[dict]) -> None:
+    """A CSV with a header of ``columns`` and one line per row dict, written atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    write_text_atomic(path, buf.getvalue())

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import shlex
 import shutil
 import sys
@@ -24,7 +23,7 @@ from pathlib import Path
 from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
 from epos_lightning.experiments import CURVE_COLUMNS, format_value, score_checkpoints, train_for
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_text_atomic
+from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_csv_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_SET = DEMO_TEST_SET
@@ -61,14 +60,6 @@ def read_table(path: Path) -> list[dict]:
         return []
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-def write_table(path: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
-    w.writeheader()
-    w.writerows(rows)
-    write_text_atomic(path, buf.getvalue())
 
 
 def run_variant(name: str, args: list[str], config: str, out: Path, minutes: float, dataset: Path) -> dict:
@@ -127,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"=== {name}: {shlex.join(args) or '(the config as it is)'}, {a.minutes:g} min", flush=True)
         row = run_variant(name, args, a.config, out, a.minutes, dataset) | {"digest": digest}
         rows = [r for r in rows if r["variant"] != name] + [row]
-        write_table(table_path, rows)
+        write_csv_atomic(table_path, COLUMNS, rows)
     keys = ["steps", "images", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc", "correct_share_median"]
     print("| variant | " + " | ".join(keys) + " |\n|---|" + "---:|" * len(keys))
     for r in rows:

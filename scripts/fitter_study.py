@@ -13,8 +13,6 @@ changes. Writes ``OUT/fitter_study.csv`` and prints the table.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import shlex
 import sys
 from pathlib import Path
@@ -22,7 +20,7 @@ from pathlib import Path
 from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
 from epos_lightning.experiments import format_value, score_checkpoints
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.utils import split_extra_args, write_text_atomic
+from epos_lightning.utils import split_extra_args, write_csv_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_SET = DEMO_TEST_SET
@@ -85,11 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         r = score_checkpoints(a.config, args, dataset, [(0, a.ckpt, 0.0)])[0]
         rows.append({"variant": name, "arguments": shlex.join(VARIANTS[name]),
                      **{k: format_value(r[k]) for k in COLUMNS[2:]}})
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-        write_text_atomic(out / "fitter_study.csv", buf.getvalue())
+        write_csv_atomic(out / "fitter_study.csv", COLUMNS, rows)
     print(f"checkpoint {a.ckpt}, {dataset / 'test'}")
     print("| variant | " + " | ".join(COLUMNS[2:]) + " |\n|---|" + "---:|" * (len(COLUMNS) - 2))
     for r in rows:

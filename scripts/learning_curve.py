@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import os
 import sys
 from pathlib import Path
@@ -36,7 +35,7 @@ from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
 from epos_lightning.experiments import CURVE_COLUMNS as COLUMNS
 from epos_lightning.experiments import curve_steps, format_value, score_checkpoints, train_for
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_json_atomic, write_text_atomic
+from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_csv_atomic, write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_SET = DEMO_TEST_SET
@@ -51,12 +50,8 @@ def read_rows(path: Path) -> list[dict]:
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
-    w.writeheader()
-    for r in sorted(rows, key=lambda r: r["step"]):
-        w.writerow({k: ("" if r[k] is None else (r[k] if isinstance(r[k], int) else f"{r[k]:.5f}")) for k in COLUMNS})
-    write_text_atomic(path, buf.getvalue())
+    write_csv_atomic(path, COLUMNS, [{k: "" if r[k] is None else (r[k] if isinstance(r[k], int) else f"{r[k]:.5f}")
+                                      for k in COLUMNS} for r in sorted(rows, key=lambda r: r["step"])])
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
