@@ -13,9 +13,10 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import torch
 
@@ -82,6 +83,34 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike, replaceable: Callable[[Path], bool] = lambda p: False) -> Iterator[Path]:
+    """Yield a temporary folder next to ``path``; on success it becomes ``path``, on error it is removed.
+
+    An existing ``path`` must be an empty folder or one that ``replaceable(path)`` accepts (for example an earlier
+    output of the same writer); it is replaced only once the new folder is complete. Anything else is refused
+    before work starts, so a mistyped output path never loses a user's folder.
+    """
+    path = Path(path)
+    if path.exists() and not (path.is_dir() and (not any(path.iterdir()) or replaceable(path))):
+        raise FileExistsError(f"{path}: exists and is not an empty folder or an earlier output of this writer; "
+                              "give a new output folder")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

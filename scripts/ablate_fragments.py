@@ -28,6 +28,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # noqa: E402  (scripts/demo.py: the test set, training and scoring steps)
 
+from epos_lightning.errors import run_command
 from epos_lightning.objects.procedural import procedural_objects  # noqa: E402
 from epos_lightning.utils import atomic_path, read_json, split_extra_args, write_json_atomic  # noqa: E402
 
@@ -115,4 +116,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -11,6 +11,7 @@ For 1 and 5 objects per image at 640x480 it prints
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 
@@ -21,6 +22,7 @@ from torch.utils.data import DataLoader
 from epos_lightning.data.datasets import BopScenes, SyntheticScenes, default_intrinsics
 from epos_lightning.data.scenes import sample_instances
 from epos_lightning.data.synthesize import write_bop_dataset
+from epos_lightning.errors import run_command
 from epos_lightning.objects.fragments import load_or_compute_fragments
 from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.render.gt_maps import render_gt_maps
@@ -74,13 +76,13 @@ def throughput(ds, workers: int, n: int) -> float:
     return count / (time.perf_counter() - t0)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", type=int, default=24, help="images per measurement")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fragments", type=int, default=64)
-    a = p.parse_args()
+    a = p.parse_args(argv)
     torch.set_num_threads(1)
     models = procedural_objects()
     frags = [load_or_compute_fragments(m.vertices, a.fragments) for m in models]
@@ -109,4 +111,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

@@ -14,6 +14,7 @@ and the fastest run counts, so that a slow phase of a shared machine does not de
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from epos_lightning.data.scenes import random_rotation
+from epos_lightning.errors import run_command
 from epos_lightning.fitting import fit_poses
 
 REPO = Path(__file__).resolve().parents[1]
@@ -306,7 +308,7 @@ def _batched(ests, total, cpu):
     return ests, float("nan"), total, cpu
 
 
-def main():
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "bench" / "pnp_public.npz")
     ap.add_argument("--fresh", type=int, default=100, help="number of freshly generated problems (0: none)")
@@ -317,7 +319,7 @@ def main():
                          "none/uniform/0.99 (adaptive termination)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per method, interleaved; the fastest counts")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     sets = [load_npz(args.data)]
@@ -370,4 +372,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

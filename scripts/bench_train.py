@@ -31,6 +31,7 @@ import time
 
 import torch
 
+from epos_lightning.errors import run_command
 from epos_lightning.model import EposNet, epos_loss, foreground_index, gather_dense
 
 
@@ -210,4 +211,4 @@ def _demo_config_throughput(config: str, steps: int) -> tuple[float, float, int]
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

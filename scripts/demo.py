@@ -29,6 +29,7 @@ from epos_lightning.bop import BopDataset, read_results_csv
 from epos_lightning.bop.results import result_filename
 from epos_lightning.cli import run_cli
 from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
+from epos_lightning.errors import run_command
 from epos_lightning.eval import evaluate_bop19
 from epos_lightning.lit.callbacks import BopResultsWriter
 from epos_lightning.objects.procedural import procedural_objects
@@ -186,4 +187,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

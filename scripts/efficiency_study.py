@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
+from epos_lightning.errors import run_command
 from epos_lightning.experiments import CURVE_COLUMNS, format_value, score_checkpoints, train_for
 from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_csv_atomic
@@ -128,4 +129,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

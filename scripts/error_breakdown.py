@@ -38,6 +38,7 @@ import torch
 
 from epos_lightning.bop.io import write_image
 from epos_lightning.cli import run_cli
+from epos_lightning.errors import run_command
 from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
 from epos_lightning.eval.breakdown import MIN_CORRECT, Breakdown, breakdown_rows, format_table, json_ready, load_weights
 from epos_lightning.utils import split_extra_args, write_json_atomic, write_text_atomic
@@ -128,4 +129,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

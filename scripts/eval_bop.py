@@ -19,6 +19,7 @@ from pathlib import Path
 
 from epos_lightning.bop import BopDataset, read_results_csv
 from epos_lightning.bop.io import read_test_targets
+from epos_lightning.errors import run_command
 from epos_lightning.eval import average_time_per_image, evaluate_bop19
 from epos_lightning.utils import write_json_atomic
 
@@ -60,4 +61,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+from epos_lightning.errors import run_command
+
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = ("fitter", "train", "egl", "lmo")
 
@@ -144,4 +146,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from epos_lightning.bop import BopDataset
 from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
+from epos_lightning.errors import run_command
 from epos_lightning.experiments import CURVE_COLUMNS as COLUMNS
 from epos_lightning.experiments import curve_steps, format_value, score_checkpoints, train_for
 from epos_lightning.objects.procedural import procedural_objects
@@ -163,4 +164,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

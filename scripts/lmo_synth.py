@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # noqa: E402  (the training and scoring steps)
 import error_breakdown  # noqa: E402
 
+from epos_lightning.errors import run_command
 from epos_lightning.utils import read_json, split_extra_args, write_json_atomic  # noqa: E402
 
 # The LM-O objects by obj_id (BOP names).
@@ -75,4 +76,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -7,9 +7,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 from epos_lightning.data.synthesize import write_bop_dataset
+from epos_lightning.errors import run_command
 from epos_lightning.objects.model import load_models
 from epos_lightning.objects.procedural import procedural_objects
 
@@ -40,4 +42,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

@@ -102,6 +102,19 @@ class BopDataset:
         p = self.root / "test_targets_bop19.json"
         return io.read_test_targets(p) if p.is_file() else None
 
+    def check_targets(self, targets: list[dict], where: str = "targets") -> None:
+        """Refuse targets naming an image not in the split or an object without an evaluation model: the one
+        rule of ``epos predict`` and ``scripts/eval_bop.py``."""
+        known_images = {(k.scene_id, k.im_id) for k in self.image_keys}
+        known_objs = set(self.obj_ids)
+        for i, t in enumerate(targets):
+            key = (int(t["scene_id"]), int(t["im_id"]))
+            if key not in known_images:
+                raise ValueError(f"{where}[{i}]: scene {key[0]} image {key[1]} is not in {self.split_dir}")
+            if int(t["obj_id"]) not in known_objs:
+                raise ValueError(f"{where}[{i}]: obj_id {t['obj_id']} has no evaluation model in "
+                                 f"{self.eval_models_dir} (known: {sorted(known_objs)})")
+
     def K(self, key: ImageKey) -> np.ndarray:
         cams = self.scene_camera(key.scene_id)
         if key.im_id not in cams:
@@ -148,7 +161,17 @@ class BopDataset:
         p = self.scene_dir(key.scene_id) / "depth" / f"{key.im_id:06d}.png"
         if not p.is_file():
             raise FileNotFoundError(f"{p}: this split has no depth for image {key.im_id}")
-        return io.read_depth(p, self.scene_camera(key.scene_id)[key.im_id]["depth_scale"])
+        depth = io.read_depth(p, self.scene_camera(key.scene_id)[key.im_id]["depth_scale"])
+        try:
+            image = self.image_path(key)
+            w, h = io.read_image_size(image)
+        except FileNotFoundError:  # a split without colour images: the camera's size
+            image, cam = self.root / "camera.json", self.camera
+            w, h = (cam["width"], cam["height"]) if cam else (depth.shape[1], depth.shape[0])
+        if depth.shape != (h, w):
+            raise ValueError(f"{p}: the depth image is {depth.shape[1]}x{depth.shape[0]} px but {image} is "
+                             f"{w}x{h} px (VSD needs depth at the image's size)")
+        return depth
 
     def has_masks_visib(self, key: ImageKey) -> bool:
         return (self.scene_dir(key.scene_id) / "mask_visib" / f"{key.im_id:06d}_000000.png").is_file()

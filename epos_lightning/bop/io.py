@@ -80,11 +80,18 @@ def read_scene_camera(path: str | Path) -> dict[int, dict]:
     return out
 
 
-def _rotation(value, where: str) -> np.ndarray:
-    R = _vec(value, 9, where).reshape(3, 3)
-    if not np.allclose(R @ R.T, np.eye(3), atol=0.05) or np.linalg.det(R) < 0:
+ROTATION_ATOL = 0.05  # BOP files store rotations rounded (LM-O's GT: R R^T off I by up to 0.0095)
+
+
+def check_rotation(R: np.ndarray, where: str) -> np.ndarray:
+    """Validate a 3x3 rotation read from a file: orthonormal within ``ROTATION_ATOL`` and not a reflection."""
+    if not np.allclose(R @ R.T, np.eye(3), atol=ROTATION_ATOL) or np.linalg.det(R) < 0:
         raise ValueError(f"{where}: not a proper rotation matrix (R R^T != I or det(R) = -1)")
     return R
+
+
+def _rotation(value, where: str) -> np.ndarray:
+    return check_rotation(_vec(value, 9, where).reshape(3, 3), where)
 
 
 def read_scene_gt(path: str | Path) -> dict[int, list[dict]]:
@@ -173,6 +180,18 @@ def read_image(path: str | Path) -> np.ndarray:
                 arr = (255.0 * arr / max(arr.max(), 1.0)).astype(np.uint8)
                 return np.repeat(arr[..., None], 3, axis=-1)
             return np.asarray(im.convert("RGB"))
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read image ({e})") from e
+
+
+def read_image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image from its header, without decoding it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: image not found")
+    try:
+        with Image.open(path) as im:
+            return im.size
     except OSError as e:
         raise ValueError(f"{path}: cannot read image ({e})") from e
 

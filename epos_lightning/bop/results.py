@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from epos_lightning.bop.io import check_rotation
 from epos_lightning.utils import write_text_atomic
 
 HEADER = "scene_id,im_id,obj_id,score,R,t,time"
@@ -75,7 +76,7 @@ def write_results_csv(path: str | Path, estimates: list[PoseEstimate]) -> None:
 
 
 def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) -> list[PoseEstimate]:
-    """Read and validate a BOP19 results CSV.
+    """Read and validate a BOP19 results CSV (a header alone is a valid file without estimates).
 
     Raises:
         ValueError: naming the file and line of the first problem.
@@ -116,9 +117,10 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
             raise ValueError(f"{where}: non-finite value (NaN or inf)")
         if known_obj_ids is not None and obj_id not in known_obj_ids:
             raise ValueError(f"{where}: unknown obj_id {obj_id} (known: {sorted(known_obj_ids)})")
+        check_rotation(R.reshape(3, 3), f"{where}: R")
         out.append(PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time))
         line_numbers.append(n)
-    if not out:
-        raise ValueError(f"{path}: no estimates")
+    if not rows:
+        raise ValueError(f"{path}: empty file (a results CSV without estimates still has the header line)")
     _check_times(out, str(path), line_numbers)
     return out

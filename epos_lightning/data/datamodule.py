@@ -10,9 +10,12 @@ This and ``lit/`` are the only places outside ``cli.py`` that import lightning.
 
 from __future__ import annotations
 
+import hashlib
 from functools import cached_property
+from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -153,6 +156,17 @@ class EposDataModule(L.LightningDataModule):
     def obj_ids(self) -> list[int]:
         return [m.obj_id for m in self.models]
 
+    @cached_property
+    def object_set_digest(self) -> str:
+        """A digest of the object set (obj_ids, meshes, fragment centres), stored in checkpoints so that one trained
+        on other objects is refused even when the object and fragment counts agree."""
+        h = hashlib.sha256()
+        for m, f in zip(self.models, self.fragments):
+            h.update(str(m.obj_id).encode())
+            for a in (np.asarray(m.mesh.vertices), np.asarray(m.mesh.faces), f.centers.double().numpy()):
+                h.update((np.round(np.asarray(a, dtype=np.float64), 3) + 0.0).tobytes())  # + 0.0: no -0.0
+        return h.hexdigest()[:16]
+
     @property
     def fragment_centers(self) -> torch.Tensor:
         """(m, n, 3) fragment centres in mm."""
@@ -212,19 +226,39 @@ class EposDataModule(L.LightningDataModule):
         """``epos test`` evaluates on the validation source."""
         return self.val_dataloader()
 
-    def predict_dataloader(self) -> DataLoader:
-        """The images ``epos predict`` estimates poses of, in order (see ``predict_source``)."""
+    def check_predict_settings(self) -> str:
+        """Validate what ``epos predict`` will run on before anything is loaded; returns the source folder."""
         source = self.predict_source or self.val_source
         if source is None or source == "synthetic":
             raise ValueError("data.predict_source: give a BOP dataset folder or a folder of images")
+        folder = Path(source)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"data.predict_source: {folder} is not a folder")
+        if self.predict_camera is None:
+            if not (folder / self.val_split).is_dir() and any(
+                    p.suffix.lower() in (".png", ".jpg", ".jpeg") for p in folder.iterdir()):
+                raise ValueError(f"data.predict_source: {folder} is a folder of images, not a BOP dataset (no "
+                                 f"'{self.val_split}' split folder); give its camera with --data.predict_camera "
+                                 "camera.json and the objects with --data.predict_targets '{obj_id: instances}'")
+            return source
+        if not Path(self.predict_camera).is_file():
+            raise FileNotFoundError(f"data.predict_camera: {self.predict_camera}: camera file not found")
+        if not self.predict_targets:
+            raise ValueError("data.predict_targets: an image folder needs the objects to look for, "
+                             "e.g. {1: 1, 5: 2} (obj_id: instances)")
+        unknown = sorted(set(self.predict_targets) - set(self.obj_ids))
+        if unknown:
+            raise ValueError(f"data.predict_targets: unknown obj_ids {unknown} (known: {self.obj_ids})")
+        bad = {o: c for o, c in self.predict_targets.items() if c < 1}
+        if bad:
+            raise ValueError(f"data.predict_targets: instance counts must be at least 1, got {bad}")
+        return source
+
+    def predict_dataloader(self) -> DataLoader:
+        """The images ``epos predict`` estimates poses of, in order (see ``predict_source``)."""
+        source = self.check_predict_settings()
         if self.predict_camera is not None:
-            if not self.predict_targets:
-                raise ValueError("data.predict_targets: an image folder needs the objects to look for, "
-                                 "e.g. {1: 1, 5: 2} (obj_id: instances)")
             index = {o: i for i, o in enumerate(self.obj_ids)}
-            unknown = sorted(set(self.predict_targets) - set(index))
-            if unknown:
-                raise ValueError(f"data.predict_targets: unknown obj_ids {unknown} (known: {self.obj_ids})")
             ds = ImageFolder(source, self.predict_camera, self.num_objects,
                              {index[o]: c for o, c in self.predict_targets.items()}, self.image_width,
                              self.image_height, self.max_instances)

@@ -23,6 +23,7 @@ GL context lazily in whichever process (DataLoader worker) renders first.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -294,7 +295,13 @@ class BopScenes(_GTDataset):
         # The dataset's own BOP19 targets, when it has them, decide what to look for in each image.
         self.targets: dict[tuple[int, int], dict[int, int]] | None = None
         if self.bop.targets is not None:
+            if (self.bop.eval_models_dir / "models_info.json").is_file():  # the rule scripts/eval_bop.py applies
+                self.bop.check_targets(self.bop.targets, f"{self.bop.root / 'test_targets_bop19.json'}: targets")
             self.targets = {}
+            skipped = sorted({t["obj_id"] for t in self.bop.targets} - set(self.index_of))
+            if skipped:
+                warnings.warn(f"{self.bop.root / 'test_targets_bop19.json'}: targets of obj_ids {skipped} are "
+                              f"skipped: they are not in the object set ({sorted(self.index_of)})", stacklevel=2)
             for t in self.bop.targets:
                 if t["obj_id"] in self.index_of:
                     per_image = self.targets.setdefault((t["scene_id"], t["im_id"]), {})

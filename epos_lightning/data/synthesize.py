@@ -20,7 +20,7 @@ from epos_lightning.data.scenes import PhotoBackgrounds, procedural_background, 
 from epos_lightning.objects.model import ObjectModel, save_models
 from epos_lightning.render.gt_maps import render_alone_on_large_canvas
 from epos_lightning.render.renderer import Instance, Renderer
-from epos_lightning.utils import read_json, settings_digest, write_json_atomic
+from epos_lightning.utils import atomic_dir, read_json, settings_digest, write_json_atomic
 
 #: BOP19 targets keep instances at least this visible.
 MIN_VISIB_TARGET = 0.1
@@ -86,14 +86,34 @@ def write_bop_dataset(out_dir: str | Path, models: list[ObjectModel], num_scenes
                       depth_scale: float = 0.1, seed: int = 0, repeat_objects: bool = True) -> Path:
     """Render a BOP-format dataset of random multi-object scenes with mutual occlusion; returns ``out_dir``.
 
-    Every file is written atomically; the object models go to ``models/`` and ``models_eval/``.
+    The arguments are checked before anything is rendered, and the dataset is written into a temporary folder
+    that becomes ``out_dir`` when complete (an earlier dataset there is replaced then; a non-empty folder that is
+    not a BOP dataset is refused). The object models go to ``models/`` and ``models_eval/``.
     """
     out_dir = Path(out_dir)
+    for name, value in (("num_scenes", num_scenes), ("images_per_scene", images_per_scene), ("width", width),
+                        ("height", height)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+    if not 1 <= instances_per_image[0] <= instances_per_image[1]:
+        raise ValueError(f"instances_per_image: need 1 <= min <= max, got {instances_per_image}")
+    if not 0 < distance_mm[0] <= distance_mm[1] < float("inf"):
+        raise ValueError(f"distance_mm: need 0 < min <= max (mm), got {distance_mm}")
+    if not depth_scale > 0:
+        raise ValueError(f"depth_scale: expected a positive number, got {depth_scale!r}")
+    if not models:
+        raise ValueError("models: no object models to render")
     if K is None:
         K = np.array([[572.4, 0.0, width / 2 - 0.5], [0.0, 573.6, height / 2 - 0.5], [0.0, 0.0, 1.0]])
     K = io.check_K(np.asarray(K, dtype=np.float64), "K")
-    if not 1 <= instances_per_image[0] <= instances_per_image[1]:
-        raise ValueError(f"instances_per_image: need 1 <= min <= max, got {instances_per_image}")
+    with atomic_dir(out_dir, replaceable=lambda p: (p / "camera.json").is_file()) as tmp:
+        _write_scenes(tmp, models, num_scenes, images_per_scene, instances_per_image, width, height, K,
+                      distance_mm, split, depth_scale, seed, repeat_objects)
+    return out_dir
+
+
+def _write_scenes(out_dir: Path, models, num_scenes, images_per_scene, instances_per_image, width, height, K,
+                  distance_mm, split, depth_scale, seed, repeat_objects) -> None:
     save_models(out_dir / "models", models)
     save_models(out_dir / "models_eval", models)
     io.write_camera(out_dir / "camera.json", K, width, height, depth_scale)
@@ -130,7 +150,6 @@ def write_bop_dataset(out_dir: str | Path, models: list[ObjectModel], num_scenes
         io.write_test_targets(out_dir / "test_targets_bop19.json", targets)
     finally:
         renderer.delete()
-    return out_dir
 
 
 def ensure_bop_dataset(out_dir: str | Path, models: list[ObjectModel], force: bool = False, split: str = "test",

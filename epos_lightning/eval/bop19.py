@@ -597,15 +597,10 @@ def evaluate_bop19(dataset, estimates: Sequence, targets: Sequence[Mapping] | No
     """
     targets = list(targets if targets is not None else (dataset.targets or targets_from_gt_info(dataset)))
     by_image: dict[tuple[int, int], dict[int, int]] = {}
-    known_images = set((k.scene_id, k.im_id) for k in dataset.image_keys)
+    dataset.check_targets(targets)
     known_objs = set(dataset.obj_ids)
-    for i, t in enumerate(targets):
+    for t in targets:
         key = (int(t["scene_id"]), int(t["im_id"]))
-        if key not in known_images:
-            raise ValueError(f"targets[{i}]: scene {key[0]} image {key[1]} is not in {dataset.split_dir}")
-        if int(t["obj_id"]) not in known_objs:
-            raise ValueError(f"targets[{i}]: obj_id {t['obj_id']} has no evaluation model (known: "
-                             f"{sorted(known_objs)})")
         by_image.setdefault(key, {})
         by_image[key][int(t["obj_id"])] = by_image[key].get(int(t["obj_id"]), 0) + int(t["inst_count"])
     from epos_lightning.bop.dataset import ImageKey

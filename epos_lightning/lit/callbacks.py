@@ -19,7 +19,6 @@ from lightning.pytorch import Callback
 from lightning.pytorch.callbacks import BasePredictionWriter
 
 from epos_lightning.bop.results import PoseEstimate, result_filename, write_results_csv
-
 from epos_lightning.utils import write_json_atomic
 
 
@@ -94,6 +93,10 @@ class BopResultsWriter(BasePredictionWriter):
         overlays: how many images get an overlay panel in ``<name>_overlays.png`` (0: none).
         per_image_json: also write ``poses/<scene>_<im>.json`` for every image, also those without estimates:
             the image file, the time and per estimate obj_id, score, R_m2c (3x3) and t_m2c_mm (3,).
+
+    The CSV is written also when nothing was found (the header alone, which the BOP toolkit accepts). A rerun into
+    the same folder replaces this writer's files there: the per-image JSONs and the overlay grid that the new run
+    did not write are removed once its own are in place; other files in the folder are left alone.
     """
 
     def __init__(self, out_dir: str = "outputs/predict", method: str = "eposlightning", dataset: str = "dataset",
@@ -140,22 +143,31 @@ class BopResultsWriter(BasePredictionWriter):
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path = self.out_dir / self.filename
-        if self.estimates:
-            write_results_csv(path, self.estimates)
+        write_results_csv(path, self.estimates)  # the header alone when nothing was found
+        overlays = self.out_dir / (path.stem + "_overlays.png")
         if self.panels:
-            write_image(self.out_dir / (path.stem + "_overlays.png"), overlay_grid(self.panels))
+            write_image(overlays, overlay_grid(self.panels))
         per_image: dict[tuple[int, int], list[PoseEstimate]] = {key: [] for key in self.images}
         for e in self.estimates:
             per_image.setdefault((e.scene_id, e.im_id), []).append(e)
+        written = set()
         if self.per_image_json:
             for (s, i), ests in sorted(per_image.items()):
                 time_s, image = self.images.get((s, i), (ests[0].time if ests else 0.0, None))
                 poses = [{"obj_id": e.obj_id, "score": e.score, "R_m2c": np.asarray(e.R_m2c).tolist(),
                           "t_m2c_mm": np.asarray(e.t_m2c).tolist()} for e in ests]
-                write_json_atomic(self.out_dir / "poses" / f"{s:06d}_{i:06d}.json",
+                file = self.out_dir / "poses" / f"{s:06d}_{i:06d}.json"
+                written.add(file)
+                write_json_atomic(file,
                                   {"scene_id": s, "im_id": i, "image": None if image is None else image.name,
                                    "image_path": None if image is None else str(image), "time_s": time_s,
                                    "poses": poses})
+        # A previous run into the same folder: its files of this writer that this run did not rewrite go, after
+        # the new ones are in place (an interrupted run leaves the previous results whole).
+        stale = [p for p in (self.out_dir / "poses").glob("[0-9]*_[0-9]*.json") if p not in written]
+        stale += [overlays] if overlays.is_file() and not self.panels else []
+        for p in stale:
+            p.unlink()
         print(f"wrote {len(self.estimates)} estimates of {len(per_image)} images to {path}"
               + (f" and per-image poses to {self.out_dir / 'poses'}" if self.per_image_json else ""))
 

@@ -64,6 +64,8 @@ class EposModule(LightningModule):
             error in mm; stored as the buffer ``fragment_sizes_mm`` (NaN when unknown), not as a hyper-parameter.
         fragment_centers: optional (m, n, 3) fragment centres g in mm (model frame), for the inference path's
             3D points ``g + h * r``; stored as the buffer ``fragment_centers_mm`` (NaN when unknown).
+        object_set_digest: the DataModule's digest of the object set (linked); a checkpoint whose digest differs
+            is refused on loading.
         lambda1, lambda2, huber_delta: loss weights and Huber delta (paper: 1, 100, 1).
         optimizer: ``"sgd"`` (momentum, the authors' code), ``"adam"`` or ``"adamw"``.
         lr: base learning rate (paper: 1e-4).
@@ -105,6 +107,7 @@ class EposModule(LightningModule):
         bn_momentum: float = 0.1,
         fragment_sizes: list[list[float]] | torch.Tensor | None = None,
         fragment_centers: list[list[list[float]]] | torch.Tensor | None = None,
+        object_set_digest: str | None = None,
         lambda1: float = 1.0,
         lambda2: float = 100.0,
         huber_delta: float = 1.0,
@@ -167,8 +170,8 @@ class EposModule(LightningModule):
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint trained for another object set, fragment count or backbone, naming the setting."""
         saved = checkpoint.get("hyper_parameters", {})
-        for key in ("num_objects", "num_fragments", "backbone"):
-            if key in saved and saved[key] != self.hparams[key]:
+        for key in ("num_objects", "num_fragments", "backbone", "object_set_digest"):
+            if saved.get(key) is not None and self.hparams.get(key) is not None and saved[key] != self.hparams[key]:
                 raise ValueError(f"checkpoint: model.{key} is {saved[key]!r} in the checkpoint but "
                                  f"{self.hparams[key]!r} in this model (a checkpoint of a different object set, "
                                  "fragment count or backbone)")

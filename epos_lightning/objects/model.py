@@ -25,6 +25,15 @@ MAX_SYM_DISC_STEP = 0.01
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
 
+def unreadable_mesh(path: Path, error: Exception) -> ValueError:
+    """The error for a file trimesh cannot load. An ImportError is trimesh trying an optional decoder on content
+    that is not the format the suffix names (a text file called .stl), not a missing dependency of ours."""
+    if isinstance(error, ImportError):
+        return ValueError(f"{path}: not a {path.suffix.lstrip('.').upper() or 'mesh'} file that can be read "
+                          "(its content is not in the format its suffix names)")
+    return ValueError(f"{path}: cannot read the mesh ({type(error).__name__}: {error})")
+
+
 def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
     """Load a PLY/OBJ/STL/GLB mesh with trimesh and return it in millimetres.
 
@@ -42,7 +51,7 @@ def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises many different types for corrupt files
-        raise ValueError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
+        raise unreadable_mesh(path, e) from e
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0:
         raise ValueError(f"{path}: no mesh vertices found")
     if len(mesh.faces) == 0:

@@ -26,7 +26,6 @@ merging, subdivision and colour conversion are trimesh's.
 from __future__ import annotations
 
 import argparse
-import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +41,7 @@ from epos_lightning.objects.model import (
     mesh_diameter,
     model_filename,
     save_models,
+    unreadable_mesh,
 )
 from epos_lightning.objects.symmetry import SymmetryReport, detect_symmetries
 from epos_lightning.utils import read_json, write_json_atomic
@@ -101,7 +101,7 @@ def _geometries(path: Path) -> list[trimesh.Trimesh]:
     try:
         loaded = trimesh.load(path, process=False)
     except Exception as e:  # trimesh raises many different types for corrupt files
-        raise ValueError(f"{path}: cannot read the mesh ({type(e).__name__}: {e})") from e
+        raise unreadable_mesh(path, e) from e
     if isinstance(loaded, trimesh.Scene):
         geoms = loaded.dump()  # scene-graph transforms applied
     else:
@@ -367,13 +367,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``epos objects ...``; returns the exit code (argparse exits 2 on bad arguments)."""
+    """``epos objects ...``; returns the exit code (argparse exits 2 on bad arguments; a bad mesh or folder raises
+    with a message naming it, which ``epos`` prints as one line, exit code 2)."""
     args = build_parser().parse_args(argv)
-    try:
-        prepare_objects(args.mesh_dir, args.out, units=args.units, num_fragments=args.num_fragments,
-                        accept_symmetries=args.accept_symmetries, symmetry_tolerance=args.symmetry_tolerance,
-                        max_hole_fraction=args.max_hole_fraction, fragment_cache_dir=args.fragment_cache_dir)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"epos objects prepare: {e}", file=sys.stderr)
-        return 1
+    prepare_objects(args.mesh_dir, args.out, units=args.units, num_fragments=args.num_fragments,
+                    accept_symmetries=args.accept_symmetries, symmetry_tolerance=args.symmetry_tolerance,
+                    max_hole_fraction=args.max_hole_fraction, fragment_cache_dir=args.fragment_cache_dir)
     return 0

@@ -54,13 +54,22 @@ def test_writer_refuses_bad_estimates_and_writes_nothing(tmp_path):
     ("1,2,3,nan,1 0 0 0 1 0 0 0 1,0 0 100,1\n", "line 1: non-finite"),
     ("1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 100,1\n1,2,4,0.5,1 0 0 0 1 0 0 0 1,0 0 100,2\n", "line 2: .*inconsistent times"),
     ("1,2,99,0.5,1 0 0 0 1 0 0 0 1,0 0 100,1\n", "line 1: unknown obj_id 99"),
-    ("", "no estimates"),
+    ("", "empty file"),
+    ("1,2,3,0.5,1 0 0 0 1 0 0 0 -1,0 0 100,1\n", "line 1: R: not a proper rotation"),  # a reflection
+    ("1,2,3,0.5,1 0 0 0 2 0 0 0 1,0 0 100,1\n", "line 1: R: not a proper rotation"),  # not orthonormal
 ])
 def test_reader_rejects_bad_files(tmp_path, body, match):
     p = tmp_path / "r.csv"
     p.write_text(body)
     with pytest.raises(ValueError, match=match):
         read_results_csv(p, known_obj_ids={3, 4})
+
+
+def test_header_alone_is_a_file_without_estimates(tmp_path):
+    p = tmp_path / "r.csv"
+    write_results_csv(p, [])
+    assert p.read_text().splitlines() == ["scene_id,im_id,obj_id,score,R,t,time"]
+    assert read_results_csv(p) == []
 
 
 def test_times_within_a_millisecond_are_consistent(tmp_path):

@@ -146,7 +146,9 @@ def test_refusals_name_the_file_and_the_reason(tmp_path, capsys):
     assert "no mesh files" in err and "readme.txt" in err
     err = refused({})
     assert "the folder is empty" in err
-    assert _run(tmp_path / "nowhere", "--out", tmp_path / "never") == 1
+    err = refused({"text.stl": lambda p: p.write_bytes(b"solid \xff\xfe not a mesh \x00\x01" * 8)})
+    assert "text.stl: not a STL file that can be read" in err and "charset" not in err
+    assert _run(tmp_path / "nowhere", "--out", tmp_path / "never") == 2
     assert "nowhere: mesh folder not found" in capsys.readouterr().err
     err = refused({"good.stl": good.export}, "--units", "inch")
     assert "--units" in err and "inch" in err
