@@ -15,24 +15,16 @@ from PIL import Image
 
 from epos_lightning.bop import BopDataset, PoseEstimate, write_results_csv
 from epos_lightning.cli import loose_targets
+from epos_lightning.errors import run_command
 
 pytestmark = pytest.mark.render
 ROOT = Path(__file__).resolve().parents[1]
-EPOS = [sys.executable, "-c", "from epos_lightning.cli import main; main()"]
 DEMO = str(ROOT / "configs" / "demo.yaml")
 
 
-def refused(args: list[str], *named: str, debug: bool = False) -> str:
-    """Run a command that must refuse its input; returns the error line after checking the contract."""
-    env = dict(os.environ, PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "osmesa"))
-    env.pop("EPOS_DEBUG", None)
-    done = subprocess.run(args + (["--debug"] if debug else []), cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=300)
-    err = done.stderr
-    assert done.returncode == (1 if debug else 2), (done.returncode, err[-2000:])
-    if debug:
-        assert "Traceback" in err
-        return err
+def check_error(code: int, err: str, named: tuple[str, ...]) -> str:
+    """The contract: exit 2, no traceback, one line ``error: ...`` naming each of ``named``; returns the line."""
+    assert code == 2, (code, err[-2000:])
     assert "Traceback" not in err, err[-2000:]
     errors = [line for line in err.splitlines() if line.startswith("error: ")]
     assert len(errors) == 1, err[-2000:]
@@ -41,8 +33,22 @@ def refused(args: list[str], *named: str, debug: bool = False) -> str:
     return errors[0]
 
 
-def script(name: str) -> list[str]:
-    return [sys.executable, str(ROOT / "scripts" / name)]
+@pytest.fixture
+def refused(capsys, monkeypatch, load_script):
+    """``refused(["epos", ...] or ["eval_bop", ...], *named)``: run the command in this process, as its console
+    entry point does (``run_command``), and check the contract."""
+    monkeypatch.delenv("EPOS_DEBUG", raising=False)
+    monkeypatch.setattr(sys, "argv", ["epos"])
+
+    def run(argv: list[str], *named: str) -> str:
+        from epos_lightning.cli import dispatch
+
+        main = dispatch if argv[0] == "epos" else load_script(argv[0]).main
+        capsys.readouterr()
+        code = run_command(main, argv[1:])
+        return check_error(code, capsys.readouterr().err, named)
+
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -63,16 +69,16 @@ def _gt_csv(dataset: Path, path: Path, R=None) -> Path:
     return path
 
 
-def test_meshes(tmp_path):
+def test_meshes(refused, tmp_path):
     meshes = tmp_path / "meshes"
     meshes.mkdir()
     (meshes / "part.stl").write_bytes(b"solid \xff\xfe not a mesh \x00\x01" * 8)  # neither binary nor ASCII STL
-    line = refused([*EPOS, "objects", "prepare", str(meshes), "--out", str(tmp_path / "objs")], "part.stl",
+    line = refused(["epos", "objects", "prepare", str(meshes), "--out", str(tmp_path / "objs")], "part.stl",
                    "not a STL file")
     assert "charset" not in line and not (tmp_path / "objs").exists()
 
 
-def test_bop_files_depth_of_another_size(bop, tmp_path):
+def test_bop_files_depth_of_another_size(refused, bop, tmp_path):
     import shutil
 
     copy = tmp_path / "bop"
@@ -80,14 +86,14 @@ def test_bop_files_depth_of_another_size(bop, tmp_path):
     depth = next((copy / "test").glob("*/depth/*.png"))
     Image.fromarray(np.zeros((24, 32), np.uint16)).save(depth)
     results = _gt_csv(copy, tmp_path / "gt_tiny-test.csv")
-    refused([*script("eval_bop.py"), "--results", str(results), "--dataset", str(copy)], str(depth), "32x24",
+    refused(["eval_bop", "--results", str(results), "--dataset", str(copy)], str(depth), "32x24",
             "64x48")
     assert not (tmp_path / "gt_tiny-test_scores.json").exists()
 
 
-def test_results_files(bop, tmp_path):
+def test_results_files(refused, bop, tmp_path):
     reflected = _gt_csv(bop, tmp_path / "refl_tiny-test.csv", R=np.diag([1.0, 1.0, -1.0]))
-    refused([*script("eval_bop.py"), "--results", str(reflected), "--dataset", str(bop)], "refl_tiny-test.csv",
+    refused(["eval_bop", "--results", str(reflected), "--dataset", str(bop)], "refl_tiny-test.csv",
             "line 2", "not a proper rotation")
     assert not (tmp_path / "refl_tiny-test_scores.json").exists()
 
@@ -102,40 +108,69 @@ def test_header_only_results_score_zero(bop, tmp_path):
     assert scores.num_targets > 0 and scores.ar == 0.0
 
 
-def test_configs_and_cli_settings(tmp_path):
-    refused([*EPOS, "fit", "-c", str(tmp_path / "nope.yaml")], "nope.yaml")
-    refused([*EPOS, "fit", "-c", DEMO, "--model.backbone", "resnet7"], "backbone", "resnet7")
+def test_configs_and_cli_settings(refused, tmp_path):
+    refused(["epos", "fit", "-c", str(tmp_path / "nope.yaml")], "nope.yaml")
+    refused(["epos", "fit", "-c", DEMO, "--model.backbone", "resnet7"], "backbone", "resnet7")
 
 
-def test_checkpoints(tmp_path):
+def test_checkpoints_from_the_console_entry_point(tmp_path, monkeypatch):
+    """A subprocess, as a user runs it: a truncated checkpoint is named before Lightning reads it. With --debug
+    (in this process) the error propagates, for its traceback."""
+    from epos_lightning.cli import dispatch
+
     truncated = tmp_path / "last.ckpt"
     truncated.write_bytes(b"PK\x03\x04" + b"\x00" * 1000)
-    args = [*EPOS, "validate", "-c", DEMO, "--ckpt_path", str(truncated)]
-    refused(args, "ckpt_path", str(truncated), "truncated")
-    refused(args, debug=True)  # the traceback on request
+    args = ["validate", "-c", DEMO, "--ckpt_path", str(truncated)]
+    env = {k: v for k, v in os.environ.items() if k != "EPOS_DEBUG"}
+    done = subprocess.run([sys.executable, "-m", "epos_lightning.cli", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300)
+    check_error(done.returncode, done.stderr, ("ckpt_path", str(truncated), "truncated"))
+    monkeypatch.setattr(sys, "argv", ["epos"])
+    with pytest.raises(ValueError, match="truncated"):
+        run_command(dispatch, [*args, "--debug"])
+    monkeypatch.setenv("EPOS_DEBUG", "1")
+    with pytest.raises(ValueError, match="truncated"):
+        run_command(dispatch, args)
 
 
-def test_photos_and_camera_files(tmp_path):
+def test_checkpoint_of_another_object_set_is_refused(refused, tmp_path, monkeypatch):
+    """Same object and fragment counts, other objects: the object-set digest in the checkpoint differs."""
+    from epos_lightning.cli import run_cli
+
+    monkeypatch.setattr(sys, "argv", ["epos"])
+    tiny = ["-c", DEMO, "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
+            "--data.batch_size", "2", "--data.num_workers", "0", "--data.val_samples", "2",
+            "--data.fragment_cache_dir", str(tmp_path / "cache"), "--trainer.limit_val_batches", "1",
+            "--trainer.val_check_interval", "1", "--model.pose_validation", "false",
+            "--trainer.logger.init_args.save_dir", str(tmp_path / "logs")]
+    cli = run_cli(["fit", *tiny, "--data.object_ids", "[1, 2]", "--trainer.max_steps", "1"])
+    ckpt = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+    assert run_cli(["validate", *tiny, "--data.object_ids", "[1, 2]", "--ckpt_path", str(ckpt)]).trainer
+    refused(["epos", "validate", *tiny, "--data.object_ids", "[3, 4]", "--ckpt_path", str(ckpt)],
+            "object_set_digest", "different object set")
+
+
+def test_photos_and_camera_files(refused, tmp_path):
     photos = tmp_path / "photos"
     photos.mkdir()
     Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(photos / "a.png")
-    base = [*EPOS, "predict", "-c", DEMO, "--data.predict_source", str(photos)]
+    base = ["epos", "predict", "-c", DEMO, "--data.predict_source", str(photos)]
     refused(base, "data.predict_source", "folder of images", "--data.predict_camera")
     refused([*base, "--data.predict_camera", str(tmp_path / "camera.json"), "--data.predict_targets", "{1:1}"],
             "data.predict_camera", "camera.json")
 
 
-def test_output_folders(tmp_path):
+def test_output_folders(refused, tmp_path):
     a_file = tmp_path / "results"
     a_file.write_text("mine")
-    refused([*EPOS, "predict", "-c", DEMO, "--data.predict_source", str(tmp_path),
+    refused(["epos", "predict", "-c", DEMO, "--data.predict_source", str(tmp_path),
              "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
              f"--trainer.callbacks.out_dir={a_file}"], "out_dir", str(a_file), "is a file")
     assert a_file.read_text() == "mine"
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
-    mk = script("make_bop_dataset.py")
+    mk = ["make_bop_dataset"]
     refused([*mk, "--out", str(mine), "--scenes", "1", "--images", "1", "--width", "64", "--height", "48"],
             str(mine), "not an empty folder")
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
@@ -149,3 +184,21 @@ def test_targets_written_without_spaces_are_accepted():
     assert loose_targets(["--data.predict_targets", "{4:1,5 :2}", "--x", "{4:1}"]) == \
         ["--data.predict_targets", "{4: 1,5: 2}", "--x", "{4:1}"]
     assert loose_targets(["--data.predict_targets={4:1}"]) == ["--data.predict_targets={4: 1}"]
+
+
+def test_prediction_that_finds_nothing_writes_the_header_and_replaces_a_previous_run(tmp_path):
+    from epos_lightning.bop import read_results_csv
+    from epos_lightning.lit.callbacks import BopResultsWriter
+
+    out = tmp_path / "predict"
+    (out / "poses").mkdir(parents=True)
+    stale = [out / "poses" / "000001_000007.json", out / "eposlightning_tiny-test_overlays.png"]
+    for p in stale:
+        p.write_text("from the previous run")
+    (out / "mine.txt").write_text("keep")
+    writer = BopResultsWriter(str(out), dataset="tiny", overlays=0)
+    writer.images = {(1, 0): (0.25, None)}  # one image predicted, nothing found in it
+    writer.on_predict_end(None, None)
+    assert read_results_csv(out / "eposlightning_tiny-test.csv") == []
+    assert sorted(p.name for p in (out / "poses").iterdir()) == ["000001_000000.json"]
+    assert not any(p.exists() for p in stale) and (out / "mine.txt").read_text() == "keep"

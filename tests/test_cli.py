@@ -53,14 +53,15 @@ def test_fit_logs_checkpoints_and_resumes(tmp_path):
         assert f"{'val' if sub == 'validate' else 'test'}/loss" in done.trainer.callback_metrics
 
 
-def test_bad_settings_name_the_setting(tmp_path, capsys):
-    with pytest.raises(SystemExit):
+def test_bad_settings_name_the_setting(tmp_path):
+    """run_cli raises (the ``epos`` entry point prints the one line; tests/test_bad_input.py)."""
+    import argparse
+
+    with pytest.raises(argparse.ArgumentError) as e:
         run_cli([*tiny(tmp_path), "--model.backbone", "resnet7"], run=False)
-    err = capsys.readouterr().err
-    assert "backbone" in err and "resnet7" in err
-    with pytest.raises(SystemExit):
+    assert "backbone" in str(e.value) and "resnet7" in str(e.value)
+    with pytest.raises(argparse.ArgumentError, match="num_objects"):
         run_cli([*tiny(tmp_path), "--model.num_objects", "3"], run=False)  # linked: set through data
-    assert "num_objects" in capsys.readouterr().err
     with pytest.raises(ValueError, match="object_ids"):
         run_cli([*tiny(tmp_path), "--data.object_ids", "[42]"], run=False)
 
