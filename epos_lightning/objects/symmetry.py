@@ -216,7 +216,9 @@ class _SurfaceTest:
             worst = float(dist.max())
             if failed or worst > tol:
                 return False, worst
-            if cdiff is not None and float((cdiff > _COLOUR_TOL).mean()) > _COLOUR_OUTLIERS:
+            # The colour test is a share of outliers, decided on the whole sample only: on the first 128 points
+            # two border points would already be 1.6 % (a coloured surface of revolution failed at random angles).
+            if count is None and cdiff is not None and float((cdiff > _COLOUR_TOL).mean()) > _COLOUR_OUTLIERS:
                 return False, worst
         return True, worst
 
@@ -324,24 +326,31 @@ def detect_symmetries(mesh: trimesh.Trimesh, tolerance: float = 0.01, colors: np
                 pca[(i + 1) % 3], pca[(i + 2) % 3] = u, v
     axes = _unique_axes(pca + _face_group_axes(mesh))
 
-    accepted: list[np.ndarray] = []
+    # Continuous first: all test angles must pass.
     continuous: list[tuple[np.ndarray, float]] = []
     for a in axes:
-        # Continuous first: all test angles must pass.
-        ok = all(test.passes(rotation_about_axis(ang, a), tol)[0] for ang in CONTINUOUS_TEST_ANGLES)
-        if ok:
+        if all(test.passes(rotation_about_axis(ang, a), tol)[0] for ang in CONTINUOUS_TEST_ANGLES):
             continuous.append((a, max(test.exact_max(rotation_about_axis(ang, a))
                                       for ang in CONTINUOUS_TEST_ANGLES[:3])))
-            continue
+    cont_axes = [a for a, _ in continuous]  # distinct already, as the candidate axes are
+    accepted: list[np.ndarray] = []
+    if len(cont_axes) == 1:
+        # A surface of revolution. Every symmetry maps the axis c onto +-c, so it is a rotation about c (generated
+        # by the continuous symmetry) or a flip about an axis perpendicular to c; and when one such flip is a
+        # symmetry, all are (a flip composed with rotations about c). The discrete part is one flip or none:
+        # testing any other candidate axis would only add flips equal to it up to a rotation about c.
+        flip = rotation_about_axis(math.pi, _perpendicular(cont_axes[0])[0])
+        if test.passes(flip, tol)[0]:
+            accepted.append(flip)
+    for a in [] if len(cont_axes) == 1 else [a for a in axes if not any(a is c for c in cont_axes)]:
         for k in range(2, MAX_ORDER + 1):  # each passing order is a generator; the closure combines them
             R = rotation_about_axis(2 * math.pi / k, a)
             if test.passes(R, tol)[0]:
                 accepted.append(R)
-    cont_axes = [a for a, _ in continuous]  # distinct already, as the candidate axes are
 
     # Flips about axes of degenerate planes (the angle in the plane is not fixed by the moments).
     for i in range(3):
-        if isotropic or not distinct(i):
+        if isotropic or not distinct(i) or len(cont_axes) == 1:
             continue
         a = pca[i]
         plane_degenerate = abs(moments[(i + 1) % 3] - moments[(i + 2) % 3]) <= _DEGENERATE * scale

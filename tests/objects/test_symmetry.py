@@ -113,3 +113,74 @@ def test_offsets_of_an_off_centre_axis_and_bad_arguments():
         detect_symmetries(cyl, tolerance=0.0)
     with pytest.raises(ValueError, match="colors"):
         detect_symmetries(cyl, colors="yes")
+
+
+def _revolved(profile, sections: int, ring_colours=None, pose=True) -> trimesh.Trimesh:
+    """A closed surface of revolution of ``profile`` ((r, z) from pole to pole) with ``sections`` segments about z,
+    optionally one RGB per profile vertex (bands along the axis), tilted and moved off the origin."""
+    mesh = trimesh.creation.revolve(np.asarray(profile, dtype=float), sections=sections)
+    if ring_colours is not None:
+        z = np.asarray(profile, dtype=float)[:, 1]
+        ring = np.abs(mesh.vertices[:, 2][:, None] - z[None]).argmin(1)
+        rgba = np.concatenate([np.asarray(ring_colours, np.uint8)[ring], np.full((len(ring), 1), 255, np.uint8)], 1)
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba)
+    if pose:
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(0.7, [1.0, 1.0, 0.0]))
+        mesh.apply_translation((30.0, -20.0, 55.0))
+    return mesh
+
+
+def _capsule_profile(r=20.0, h=60.0, cap=8, body=6):
+    a = np.linspace(-math.pi / 2, 0.0, cap)
+    bottom = [(r * math.cos(t), -h / 2 + r * math.sin(t)) for t in a]
+    body = [(r, z) for z in np.linspace(-h / 2, h / 2, body)[1:-1]]
+    return bottom + body + [(x, -z) for x, z in bottom[::-1]]
+
+
+AXIS = trimesh.transformations.rotation_matrix(0.7, [1.0, 1.0, 0.0])[:3, :3] @ [0.0, 0.0, 1.0]
+
+
+@pytest.mark.parametrize("sections", [16, 32, 64])
+@pytest.mark.parametrize("shape", ["capsule", "disc"])
+def test_surfaces_of_revolution_have_one_continuous_axis_and_one_flip(shape, sections):
+    """Off-centre, tilted axis; coarse to fine tessellation; colour bands symmetric along the axis. The minimal
+    description: the continuous axis through the centre, and one flip (any perpendicular axis; the others are it
+    composed with a rotation about the axis)."""
+    profile = _capsule_profile() if shape == "capsule" else _capsule_profile(r=6.0, h=1.0, cap=6, body=3)
+    if shape == "disc":  # a wide, flat puck: r 50 mm, height 12 mm, the polygon's chord error largest
+        profile = [(x + (44.0 if x > 0.5 else 0.0), z) for x, z in profile]
+    colours = [(220, 40, 40) if abs(z) > 0.2 * max(abs(q) for _, q in profile) else (40, 40, 220)
+               for _, z in profile]
+    report = detect_symmetries(_revolved(profile, sections, colours))
+    (cont,) = report.symmetries_continuous
+    assert abs(abs(float(np.dot(cont["axis"], AXIS))) - 1.0) < 1e-4
+    centre = np.array([30.0, -20.0, 55.0])  # the axis passes through the moved centre
+    offset = np.asarray(cont["offset"])
+    assert np.linalg.norm(np.cross(centre - offset, AXIS)) < 0.05
+    (flip,) = report.symmetries_discrete
+    M = np.reshape(flip, (4, 4))
+    assert np.allclose(M[:3, :3] @ AXIS, -AXIS, atol=1e-4) and np.allclose(M[:3, :3] @ centre + M[:3, 3], centre,
+                                                                           atol=1e-3)
+
+
+def test_near_misses_of_a_surface_of_revolution():
+    profile = _capsule_profile()
+    z = np.array([q for _, q in profile])
+    # Colour bands asymmetric along the axis (one end red): still continuous, but no flip.
+    one_end = [(220, 40, 40) if q > 0.5 * z.max() else (40, 40, 220) for q in z]
+    report = detect_symmetries(_revolved(profile, 32, one_end))
+    assert len(report.symmetries_continuous) == 1 and not report.symmetries_discrete
+    # A dent on one side (3 % of the diameter): neither continuous nor any rotation about the axis.
+    mesh = _revolved(profile, 32, pose=False)
+    side = (mesh.vertices[:, 0] > 15.0) & (np.abs(mesh.vertices[:, 2]) < 10.0)
+    mesh.vertices[side, 0] -= 3.0
+    report = detect_symmetries(mesh)
+    assert not report.symmetries_continuous
+    assert all(abs(np.reshape(M, (4, 4))[2, 2] - 1.0) > 1e-3 for M in report.symmetries_discrete), report.describe()
+    # A coloured stripe along one side: the shape is a capsule, the colour is not symmetric about the axis.
+    mesh = _revolved(profile, 32, pose=False)
+    stripe = np.where((mesh.vertices[:, 0] > 10.0)[:, None], [220, 40, 40, 255], [40, 40, 220, 255])
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=stripe.astype(np.uint8))
+    report = detect_symmetries(mesh)
+    assert not report.symmetries_continuous
+    assert all(abs(np.reshape(M, (4, 4))[2, 2] - 1.0) > 1e-3 for M in report.symmetries_discrete), report.describe()
