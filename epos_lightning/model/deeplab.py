@@ -195,7 +195,11 @@ def _read_weights(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"weights: file not found: {path!r} (weights are never downloaded; pass a local file)")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, not written by torch.save, or pickled objects beyond tensors
+        raise ValueError(f"weights: {path!r} cannot be read as a state dict ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from e
     for key in ("state_dict", "model"):
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]
