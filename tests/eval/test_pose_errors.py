@@ -254,6 +254,8 @@ def test_vsd_rendered_gt_is_zero_and_far_is_one(objects):
 
 
 def test_mssd_mspd_on_device_match_cpu(objects, device):
+    if device.type == "cpu":
+        pytest.skip("compares a GPU with the CPU; no GPU here")
     m = objects["cylinder"]
     rng = np.random.default_rng(5)
     R_gt = np.stack([_rot(rng.normal(size=3), 30.0) for _ in range(4)])

@@ -282,26 +282,32 @@ def test_shape_and_argument_errors():
 
 
 def _random_and_degenerate(n, seed):
-    """A mix of normal, hard and degenerate problems for the robustness runs."""
+    """A mix of normal, hard and degenerate problems for the robustness runs, and per problem whether it is
+    plainly solvable (at least 20 pixels, at most half of them outliers, no NaN injected, noise <= 2 px)."""
     rng = np.random.default_rng(seed)
-    probs = []
+    probs, solvable = [], []
     for i in range(n):
         kind = i % 4
         if kind == 3:
             probs.extend(_degenerate_batch(rng, torch.float32)[rng.integers(7):][:1])
+            solvable.append(False)
         else:
-            p = make_problem(rng, n_inst=1 + (kind == 2), n_pix=int(rng.integers(4, 60)),
-                             outlier_frac=float(rng.uniform(0, 0.9)), n_alt=int(rng.integers(1, 3)),
-                             noise_px=float(rng.uniform(0, 3)))
-            if rng.random() < 0.2:
+            n_pix, out, noise = int(rng.integers(4, 60)), float(rng.uniform(0, 0.9)), float(rng.uniform(0, 3))
+            p = make_problem(rng, n_inst=1 + (kind == 2), n_pix=n_pix, outlier_frac=out,
+                             n_alt=int(rng.integers(1, 3)), noise_px=noise)
+            nan = rng.random() < 0.2
+            if nan:
                 p[0][rng.integers(len(p[0]))] = np.nan
             probs.append(p)
-    return probs
+            solvable.append(n_pix >= 20 and out <= 0.5 and noise <= 2.0 and not nan)
+    return probs, solvable
 
 
 def _robustness(n, seed, dtype, chunk=250):
-    probs = _random_and_degenerate(n, seed)
-    n_found = 0
+    """Runs the mix; checks every output is finite and proper; returns (found estimates, share of the GT
+    instances of the solvable problems recovered within 5 degrees and 5 % of their distance)."""
+    probs, solvable = _random_and_degenerate(n, seed)
+    n_found, hit, total = 0, 0, 0
     for s in range(0, len(probs), chunk):
         part = probs[s:s + chunk]
         (u, X, c, pix, K), v = _batch(part, dtype, "cpu")
@@ -314,15 +320,24 @@ def _robustness(n, seed, dtype, chunk=250):
         assert torch.allclose(dets, torch.ones_like(dets), atol=1e-3)
         assert (res.t_m2c[f][:, 2] > 0).all()
         n_found += int(f.sum())
-    return len(probs), n_found
+        for b, p in enumerate(part):
+            if not solvable[s + b]:
+                continue
+            ests = [(res.R_m2c[b, k].double().numpy(), res.t_m2c[b, k].double().numpy()) for k in range(f.shape[1])
+                    if f[b, k]]
+            for R, t in p[4]:
+                total += 1
+                hit += any(np.degrees(np.arccos(np.clip((np.trace(R.T @ Re) - 1) / 2, -1, 1))) < 5.0
+                           and np.linalg.norm(te - t) < 0.05 * np.linalg.norm(t) for Re, te in ests)
+    return n_found, hit / max(total, 1)
 
 
 def test_robustness_few_hundred(dtype):
-    n, n_found = _robustness(300, seed=15, dtype=dtype)
-    assert n == 300 and n_found > 100
+    n_found, recovered = _robustness(300, seed=15, dtype=dtype)
+    assert n_found > 100 and recovered > 0.85, recovered  # 0.91 measured (100 iterations, w down to ~0.25)
 
 
 @pytest.mark.slow
 def test_robustness_ten_thousand():
-    n, _ = _robustness(10000, seed=16, dtype=torch.float32)
-    assert n == 10000
+    _, recovered = _robustness(10000, seed=16, dtype=torch.float32)
+    assert recovered > 0.85, recovered
