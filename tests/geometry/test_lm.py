@@ -43,19 +43,29 @@ def test_lm_matches_opencv_refine(device, dtype):
 
 
 def test_lm_weights_and_huber_ignore_outliers(dtype):
+    """From a perturbed start (rotation and translation), the masked LM equals OpenCV's LM on the inliers alone;
+    the Huber LM, which sees the 12 outliers (40 px off), lands close to it."""
     U, X, poses = _batch(4, 60, seed=9)
     U[:, :12] += 40.0
     w = np.ones(U.shape[:2])
     w[:, :12] = 0
+    rng = np.random.default_rng(10)
+    R0 = np.array([cv2.Rodrigues(rng.normal(size=3) * 0.03)[0] @ R for R, _ in poses])
+    t0 = np.array([t + rng.normal(size=3) * 5 for _, t in poses])
     kw = dict(dtype=dtype)
-    R0 = torch.tensor(np.array([p[0] for p in poses]), **kw)
-    t0 = torch.tensor(np.array([p[1] for p in poses]), **kw) + 3
-    K = torch.tensor(K_VGA, **kw).expand(4, 3, 3)
-    masked = refine_pose_lm(R0, t0, torch.tensor(U, **kw), torch.tensor(X, **kw), K, weights=torch.tensor(w, **kw))
-    huber = refine_pose_lm(R0, t0, torch.tensor(U, **kw), torch.tensor(X, **kw), K, huber_px=2.0, iterations=20)
-    for i, (R, t) in enumerate(poses):
-        assert np.abs(masked.R_m2c[i].double().numpy() - R).max() < 0.03
-        assert np.abs(huber.R_m2c[i].double().numpy() - R).max() < 0.04
+    args = (torch.tensor(R0, **kw), torch.tensor(t0, **kw), torch.tensor(U, **kw), torch.tensor(X, **kw),
+            torch.tensor(K_VGA, **kw).expand(4, 3, 3))
+    masked = refine_pose_lm(*args, weights=torch.tensor(w, **kw), iterations=15)
+    huber = refine_pose_lm(*args, huber_px=2.0, iterations=20)
+    tol_R, tol_t = (1e-6, 1e-3) if dtype == torch.float64 else (1e-4, 0.1)
+    for i in range(4):
+        rvec, tvec = cv2.solvePnPRefineLM(X[i, 12:], U[i, 12:], K_VGA, None, cv2.Rodrigues(R0[i])[0],
+                                          t0[i].reshape(3, 1).copy())
+        R_cv, t_cv = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        np.testing.assert_allclose(masked.R_m2c[i].double().numpy(), R_cv, atol=tol_R)
+        np.testing.assert_allclose(masked.t_m2c[i].double().numpy(), t_cv, atol=tol_t)
+        assert np.abs(huber.R_m2c[i].double().numpy() - R_cv).max() < 0.03  # the outliers still pull a little
+        assert np.linalg.norm(huber.t_m2c[i].double().numpy() - t_cv) < 0.02 * np.linalg.norm(t_cv)
 
 
 def test_reprojection_errors_hand_case():
