@@ -1,6 +1,5 @@
 """Furthest point sampling fragments: an independent numpy FPS as the oracle, the size rule, n = 1, the cache."""
 
-import time
 
 import numpy as np
 import pytest
@@ -71,14 +70,16 @@ def test_nearest_fragment_ties_and_oracle():
     assert (nearest_fragment(p, c) == ref).float().mean() > 0.9995
 
 
-def test_64_fragments_of_100k_vertices_under_a_second():
+def test_64_fragments_of_100k_vertices_are_furthest_point_samples():
+    """The greedy furthest-point property on a large mesh: no two centres are closer than the covering radius
+    (the largest distance of a vertex to its nearest centre). Its speed is bench_data.py's business."""
     v = trimesh.creation.icosphere(subdivisions=7, radius=80).vertices[:100_000]
-    furthest_point_fragments(v, 8)  # warm-up
-    t0 = time.perf_counter()
     frags = furthest_point_fragments(v, 64)
-    # Measured, not asserted tightly: timings belong to benchmarks; this only guards against an O(n V^2) blow-up.
-    assert time.perf_counter() - t0 < 5.0
     assert frags.num_fragments == 64
+    c = frags.centers.double()
+    covering = torch.cdist(torch.as_tensor(v, dtype=torch.float64), c).min(1).values.max()
+    pairwise = torch.cdist(c, c) + torch.eye(64, dtype=torch.float64) * 1e9
+    assert pairwise.min() >= covering - 1e-6
 
 
 def test_cache_hit_and_invalidation(tmp_path):
