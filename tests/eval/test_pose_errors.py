@@ -46,14 +46,26 @@ def _t(x, dtype=torch.float64):
     return torch.as_tensor(np.asarray(x), dtype=dtype)
 
 
+def _known_symmetries(name: str) -> list[np.ndarray]:
+    """The symmetry rotations of three procedural objects written down from their shapes, not from the package:
+    the L-bracket has none, the box (distinct sides, centred, axis-aligned) the three flips about its axes, the
+    cylinder (axis z through the origin) every rotation about z, sampled as BOP does (ceil(pi / 0.01) = 315 steps),
+    each also composed with the flip about x."""
+    if name == "lbracket":
+        return [np.eye(3)]
+    if name == "box":
+        return [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    about_z = [_rot([0, 0, 1], 360.0 * k / 315) for k in range(315)]
+    return about_z + [R @ np.diag([1.0, -1.0, -1.0]) for R in about_z]
+
+
 def _oracle(model, R_e, t_e, R_g, t_g, K=None):
-    """MSSD (K None) or MSPD straight from the definition: loops over symmetries, all vertices."""
+    """MSSD (K None) or MSPD straight from the definition: loops over the hand-written symmetries, all vertices."""
     X = model.vertices
-    Rs, ts = symmetry_transformations(model.info())
     best = np.inf
     pe = X @ R_e.T + t_e
-    for R_s, t_s in zip(Rs, ts):
-        pg = (X @ R_s.T + t_s) @ R_g.T + t_g
+    for R_s in _known_symmetries(model.name):
+        pg = (X @ R_s.T) @ R_g.T + t_g
         if K is None:
             e = np.linalg.norm(pe - pg, axis=1).max()
         else:
