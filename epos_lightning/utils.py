@@ -156,3 +156,17 @@ def write_csv_atomic(path: str | os.PathLike, columns: list[str], rows: list[dic
     w.writeheader()
     w.writerows(rows)
     write_text_atomic(path, buf.getvalue())
+
+
+def dataset_argument(value: str | os.PathLike | None, env: str = "EPOS_LMO_DEV", flag: str = "--dataset") -> Path:
+    """A BOP dataset folder from a command-line value or, when none is given, the environment variable ``env``;
+    a clear error when neither is set or the folder has no ``models/``."""
+    if value is None:
+        value = os.environ.get(env) or None
+    if value is None:
+        raise ValueError(f"{flag}: give the BOP dataset folder (or set {env})")
+    path = Path(value)
+    if not (path / "models").is_dir():
+        raise FileNotFoundError(f"{flag}: {path} has no models/ folder (a BOP dataset is needed)")
+    return path
+

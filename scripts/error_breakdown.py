@@ -23,8 +23,8 @@ Writes ``error_breakdown.md`` (the table), ``error_breakdown.json`` (the table's
 BOP19 score sets) and ``error_breakdown_overlays.png`` (GT green, the network's estimates red, every image) to
 ``--out``. On the LM-O development subset, with a model trained with configs/lmo.yaml:
 
-    python scripts/error_breakdown.py --ckpt CKPT --dataset /work/shared/datasets/lmo_dev --config configs/lmo.yaml \\
-        -- --data.objects /work/shared/datasets/lmo_dev/models --data.use_masks_visib false
+    python scripts/error_breakdown.py --ckpt CKPT --dataset LMO_DEV --config configs/lmo.yaml \\
+        -- --data.objects LMO_DEV/models --data.use_masks_visib false
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The GPU check: one script, at most about 10 minutes on one GPU, one table at the end.
 
     python scripts/gpu_check.py [--out outputs/gpu_check] [--steps fitter,train,egl,lmo] [--train-minutes 2.5]
-                                [--lmo-minutes 3] [--dataset ../shared/datasets/lmo_dev]
+                                [--lmo-minutes 3] [--dataset DIR]
 
 Steps (each a subprocess of a script of ``scripts/``, its output in ``OUT/<step>.log``):
 
@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from epos_lightning.errors import run_command
+from epos_lightning.utils import dataset_argument
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = ("fitter", "train", "egl", "lmo")
@@ -75,15 +76,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", default=",".join(STEPS), help=f"comma list of {', '.join(STEPS)}")
     p.add_argument("--train-minutes", type=float, default=2.5)
     p.add_argument("--lmo-minutes", type=float, default=3.0)
-    p.add_argument("--dataset", type=Path, default=ROOT.parent / "shared" / "datasets" / "lmo_dev",
-                   help="the LM-O development subset (BOP layout) for the lmo step")
+    p.add_argument("--dataset", default=None,
+                   help="the LM-O development subset (BOP layout) for the lmo step; default $EPOS_LMO_DEV")
     a = p.parse_args(argv)
     steps = [s.strip() for s in a.steps.split(",") if s.strip()]
     bad = [s for s in steps if s not in STEPS]
     if bad:
         p.error(f"--steps: unknown {bad} (known: {', '.join(STEPS)})")
-    if "lmo" in steps and not (a.dataset / "models").is_dir():
-        p.error(f"--dataset: {a.dataset} has no models/ folder (the lmo step needs the LM-O subset)")
+    if "lmo" in steps:
+        a.dataset = dataset_argument(a.dataset)
     import torch
 
     if not torch.cuda.is_available():

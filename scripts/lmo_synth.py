@@ -1,7 +1,7 @@
 """LM-O from its meshes alone, scored on the real images: train ``configs/lmo_synth.yaml``, estimate poses on the
 real test images, score them by BOP19 (AR_MSSD, AR_MSPD: the images have no depth) and break the errors down.
 
-    python scripts/lmo_synth.py [--preset cpu|gpu] [--dataset DIR] [--out DIR] [--scratch] [-- extra epos arguments]
+    python scripts/lmo_synth.py [--preset cpu|gpu] --dataset DIR [--out DIR] [--scratch] [-- extra epos arguments]
 
 Presets (the budgets of the issue; extra arguments after ``--`` override them):
   cpu  the config as it is: 320x240, n = 16, about 30 minutes of training on 2 cores (``trainer.max_time``);
@@ -25,7 +25,7 @@ import demo  # noqa: E402  (the training and scoring steps)
 import error_breakdown  # noqa: E402
 
 from epos_lightning.errors import run_command
-from epos_lightning.utils import read_json, split_extra_args, write_json_atomic  # noqa: E402
+from epos_lightning.utils import dataset_argument, read_json, split_extra_args, write_json_atomic  # noqa: E402
 
 # The LM-O objects by obj_id (BOP names).
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
@@ -44,15 +44,14 @@ def main(argv: list[str] | None = None) -> int:
     own, extra = split_extra_args(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
-    p.add_argument("--dataset", type=Path, default=demo.ROOT.parent / "shared" / "datasets" / "lmo_dev",
-                   help="the BOP dataset to score on (its test split and models/)")
+    p.add_argument("--dataset", default=None,
+                   help="the BOP dataset to score on (its test split and models/); default $EPOS_LMO_DEV")
     p.add_argument("--config", default=str(demo.ROOT / "configs" / "lmo_synth.yaml"))
     p.add_argument("--out", type=Path, default=None, help="default: outputs/lmo_synth_<preset>[_scratch]")
     p.add_argument("--scratch", action="store_true", help="no ImageNet weights: random initialisation")
     a = p.parse_args(own)
     sys.argv[1:] = []
-    if not (a.dataset / "models").is_dir():
-        p.error(f"--dataset: {a.dataset} has no models/ folder (a BOP dataset is needed)")
+    a.dataset = dataset_argument(a.dataset)
     if a.preset == "gpu":
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     name = f"lmo_synth_{a.preset}" + ("_scratch" if a.scratch else "")
