@@ -1,4 +1,5 @@
-"""The stride pixel-centre rule of DESIGN.md, against an analytic case and a kornia round trip."""
+"""The stride pixel-centre rule (a stride-s cell (i, j) is centred on input pixel (s j + (s-1)/2, s i + (s-1)/2);
+``geometry/camera.py``), against an analytic case and a kornia round trip."""
 
 import torch
 

@@ -3,7 +3,7 @@ estimate/GT pairs), and VSD with distance maps and visibility masks as the BOP t
 
 Written by hand because no installable library provides them: the BOP toolkit pins numpy < 2 and its own renderer
 set-up, so it cannot be a dependency. The definitions follow the toolkit's ``pose_error.{mssd,mspd,vsd}``,
-``visibility.py`` ("bop19" mode) and ``misc.depth_im_to_dist_im_fast`` (see ``notes/bop_protocol.md`` section 1):
+``visibility.py`` ("bop19" mode) and ``misc.depth_im_to_dist_im_fast``:
 
 * MSSD = min over symmetries S of max over model vertices x of ``|(R_e x + t_e) - (R_g (R_s x + t_s) + t_g)|`` (mm);
   set to inf without computing when ``|t_e - t_g| >= diameter``, as ``eval_calc_errors.py`` does.

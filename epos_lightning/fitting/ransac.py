@@ -1,8 +1,9 @@
 """Batched multi-instance PnP-RANSAC of EPOS (paper Sec. 3.3) on torch tensors: the public :func:`fit_poses`.
 
-Written by hand on torch; it uses kornia only through the geometry helpers (Rodrigues in the LM). Many problems
+Written by hand on torch: no library has a batched PnP-RANSAC over many-to-many correspondences (kornia offers
+only a DLT PnP, and none of this uses kornia); P3P, EPnP and the LM are this package's ``geometry/``. Many problems
 (one object in one image each) are solved at once, each by the same steps as the authors' GC-RANSAC/Progressive-X
-set-up (``notes/epos_original.md`` Sec. 6), arranged for batches:
+set-up in their published code, arranged for batches:
 
 * hypotheses: triplets sampled PROSAC-style (confidence order, blending to uniform) or uniformly, rejected when
   they repeat a pixel, when their 2D triangle is smaller than ``tau_t_px2`` or their 3D points are collinear;
