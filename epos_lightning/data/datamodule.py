@@ -22,6 +22,7 @@ from torch.utils.data import DataLoader
 from epos_lightning.data.augment import PhotometricAugmentation
 from epos_lightning.data.datasets import BopScenes, ImageFolder, SceneGroupedSampler, SyntheticScenes
 from epos_lightning.data.scenes import PhotoBackgrounds
+from epos_lightning.model.deeplab import LABEL_STRIDE
 from epos_lightning.objects.fragments import Fragments, load_or_compute_fragments
 from epos_lightning.objects.model import ObjectModel, load_models
 from epos_lightning.objects.prepare import fragment_cache_of, models_dir_of
@@ -37,7 +38,8 @@ class EposDataModule(L.LightningDataModule):
             ``train_source`` when that is a BOP dataset.
         object_ids: BOP obj_ids to use (default: all in the folder).
         num_fragments: fragments per object (the paper: 64).
-        image_width, image_height: input size in px (BOP images are resized to it); stride: output stride.
+        image_width, image_height: input size in px (BOP images are resized to it; multiples of the network's
+            output stride, ``model.deeplab.LABEL_STRIDE`` = 4, at which the GT maps are rendered).
         train_source: ``"synthetic"`` or a BOP dataset folder; train_split: its split.
         val_source: ``"synthetic"``, a BOP dataset folder, or None for no validation; val_split: its split.
         train_samples: synthetic images per epoch; val_samples: synthetic validation images (or a cap on BOP ones).
@@ -57,7 +59,7 @@ class EposDataModule(L.LightningDataModule):
     """
 
     def __init__(self, objects: str | None = "procedural", object_ids: list[int] | None = None, num_fragments: int = 64,
-                 image_width: int = 640, image_height: int = 480, stride: int = 4,
+                 image_width: int = 640, image_height: int = 480,
                  train_source: str = "synthetic", train_split: str = "train_pbr",
                  val_source: str | None = "synthetic", val_split: str = "test",
                  train_samples: int = 1000, val_samples: int = 20, objects_per_image: tuple[int, int] = (1, 5),
@@ -82,9 +84,10 @@ class EposDataModule(L.LightningDataModule):
                 raise ValueError(f"train_crop: windows are drawn from synthetic scenes only, but train_source is "
                                  f"{train_source!r}")
             train_crop = tuple(int(v) for v in train_crop)
-            if len(train_crop) != 2 or min(train_crop) < 1 or train_crop[0] % stride or train_crop[1] % stride:
-                raise ValueError(f"train_crop: expected [width, height], positive multiples of the stride {stride}, "
-                                 f"got {list(train_crop)}")
+            if len(train_crop) != 2 or min(train_crop) < 1 or train_crop[0] % LABEL_STRIDE or \
+                    train_crop[1] % LABEL_STRIDE:
+                raise ValueError(f"train_crop: expected [width, height], positive multiples of the stride "
+                                 f"{LABEL_STRIDE}, got {list(train_crop)}")
             train_crop = (min(train_crop[0], image_width), min(train_crop[1], image_height))
             if train_crop == (image_width, image_height):  # windows as large as the frame are the frame
                 train_crop, crops_per_image = None, 1
@@ -92,7 +95,7 @@ class EposDataModule(L.LightningDataModule):
         self.objects = objects
         self.object_ids = object_ids
         self.num_fragments_ = int(num_fragments)
-        self.image_width, self.image_height, self.stride = image_width, image_height, stride
+        self.image_width, self.image_height = image_width, image_height
         self.train_source, self.train_split = train_source, train_split
         self.val_source, self.val_split = val_source, val_split
         self.train_samples, self.val_samples = train_samples, val_samples
@@ -155,6 +158,11 @@ class EposDataModule(L.LightningDataModule):
     @property
     def obj_ids(self) -> list[int]:
         return [m.obj_id for m in self.models]
+
+    @property
+    def stride(self) -> int:
+        """The stride of the GT maps: the network's output stride (not a setting: the network has one)."""
+        return LABEL_STRIDE
 
     @cached_property
     def object_set_digest(self) -> str:

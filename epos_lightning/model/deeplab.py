@@ -42,6 +42,9 @@ from epos_lightning.utils import check_shape
 BackboneName = Literal["resnet50", "resnet101", "mobilenet_v3_large", "efficientnet_lite0", "efficientnet_lite1",
                        "efficientnet_lite2"]
 BACKBONES: tuple[str, ...] = ("resnet50", "resnet101", "mobilenet_v3_large", *LITE_BACKBONES)
+#: Stride of the network's dense output (the decoder works at the stride-4 low-level features, whatever the
+#: encoder's output stride); the GT label maps are rendered at this stride.
+LABEL_STRIDE = 4
 
 # ImageNet statistics the torchvision backbones were trained with; the input contract is RGB in [0, 1]. The
 # EfficientNet-Lite ones are LITE_MEAN / LITE_STD.
