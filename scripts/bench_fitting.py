@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from epos_lightning.data.scenes import random_rotation
+from epos_lightning.geometry.rotations import random_rotation
 from epos_lightning.errors import run_command
 from epos_lightning.fitting import fit_poses
 

@@ -16,15 +16,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from epos_lightning.geometry.rotations import random_rotation
 from epos_lightning.render.renderer import Instance, Lighting
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """A rotation matrix drawn uniformly from SO(3) (normalised Gaussian quaternion)."""
-    w, x, y, z = _unit(rng.normal(size=4))
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from epos_lightning.geometry.rotations import rotation_about_axis
 from epos_lightning.utils import read_json, write_json_atomic
 
 #: BOP19 step for discretising continuous symmetries.
@@ -140,16 +141,6 @@ class ObjectModel:
     def symmetry_transformations(self, max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> tuple[np.ndarray, np.ndarray]:
         """Discretised symmetry set of this object; see :func:`symmetry_transformations`."""
         return symmetry_transformations(self.info(), max_sym_disc_step)
-
-
-def rotation_about_axis(angle: float, axis: np.ndarray) -> np.ndarray:
-    axis = axis / np.linalg.norm(axis)
-    x, y, z = axis
-    c, s = math.cos(angle), math.sin(angle)
-    C = 1.0 - c
-    return np.array([[c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-                     [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-                     [z * x * C - y * s, z * y * C + x * s, c + z * z * C]])
 
 
 def symmetry_transformations(info: dict, max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> tuple[np.ndarray, np.ndarray]:

@@ -33,7 +33,8 @@ import trimesh
 from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
-from epos_lightning.objects.model import rotation_about_axis, mesh_diameter
+from epos_lightning.geometry.rotations import rotation_about_axis
+from epos_lightning.objects.model import mesh_diameter
 
 #: Largest rotation order tried about an axis.
 MAX_ORDER = 12

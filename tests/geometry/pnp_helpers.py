@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from epos_lightning.data.scenes import random_rotation
+from epos_lightning.geometry.rotations import random_rotation
 
 K_VGA = np.array([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])
 
