@@ -2,7 +2,9 @@
 
 The object count, fragment count and the fragments themselves (centres and sizes) are linked from the DataModule
 to the model, so they are set once (``data.*``) and cannot disagree. Checkpoints, TensorBoard logging, progress
-bars and learning-rate monitoring come from the config files in ``configs/``.
+bars and learning-rate monitoring come from the config files in ``configs/``. What can be checked before any work
+is checked (the checkpoint file, output folders, the prediction inputs), and a user's mistake is one line
+``error: ...`` with exit code 2 (``epos_lightning.errors``; ``--debug`` shows the traceback).
 
     epos fit -c configs/demo.yaml
     epos fit -c configs/demo.yaml --ckpt_path outputs/demo/lightning/version_0/checkpoints/last.ckpt
