@@ -64,6 +64,12 @@ def check_intrinsics(K: torch.Tensor, name: str = "K") -> None:
         raise ValueError(f"{name}: last row must be (0, 0, 1), got {K[..., 2, :].tolist()}")
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically, on error it is removed.
@@ -78,6 +84,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes it private (0600); the result is an ordinary file
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -100,6 +107,7 @@ def atomic_dir(path: str | os.PathLike, replaceable: Callable[[Path], bool] = la
                               "give a new output folder")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it private (0700); the result is an ordinary folder
     try:
         yield tmp
         if path.exists():
