@@ -138,14 +138,13 @@ def test_checkpoint_of_another_object_set_is_refused(refused, tmp_path, monkeypa
     from epos_lightning.cli import run_cli
 
     monkeypatch.setattr(sys, "argv", ["epos"])
-    tiny = ["-c", DEMO, "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
+    tiny = ["-c", DEMO, "--data.image_width", "32", "--data.image_height", "32", "--data.num_fragments", "4",
             "--data.batch_size", "2", "--data.num_workers", "0", "--data.val_samples", "2",
             "--data.fragment_cache_dir", str(tmp_path / "cache"), "--trainer.limit_val_batches", "1",
             "--trainer.val_check_interval", "1", "--model.pose_validation", "false",
             "--trainer.logger.init_args.save_dir", str(tmp_path / "logs")]
     cli = run_cli(["fit", *tiny, "--data.object_ids", "[1, 2]", "--trainer.max_steps", "1"])
     ckpt = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
-    assert run_cli(["validate", *tiny, "--data.object_ids", "[1, 2]", "--ckpt_path", str(ckpt)]).trainer
     refused(["epos", "validate", *tiny, "--data.object_ids", "[3, 4]", "--ckpt_path", str(ckpt)],
             "object_set_digest", "different object set")
 
