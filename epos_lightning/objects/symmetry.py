@@ -343,7 +343,8 @@ def detect_symmetries(mesh: trimesh.Trimesh, tolerance: float = 0.01, colors: np
         flip = rotation_about_axis(math.pi, _perpendicular(cont_axes[0])[0])
         if test.passes(flip, tol)[0]:
             accepted.append(flip)
-    for a in [] if len(cont_axes) == 1 else [a for a in axes if not any(a is c for c in cont_axes)]:
+    others = [] if len(cont_axes) == 1 else [a for a in axes if not any(a is c for c in cont_axes)]
+    for a in others:
         for k in range(2, MAX_ORDER + 1):  # each passing order is a generator; the closure combines them
             R = rotation_about_axis(2 * math.pi / k, a)
             if test.passes(R, tol)[0]:
