@@ -8,7 +8,8 @@ is checked (the checkpoint file, output folders, the prediction inputs), and a u
 
     epos fit -c configs/demo.yaml
     epos fit -c configs/demo.yaml --ckpt_path outputs/demo/lightning/version_0/checkpoints/last.ckpt
-    epos fit -c configs/lmo.yaml --data.train_source /data/bop/lmo --trainer.devices 4 --trainer.strategy ddp
+    epos fit -c configs/paper.yaml -c configs/lmo.yaml --data.train_source /data/bop/lmo --trainer.devices 4 \
+        --trainer.strategy ddp
     epos doctor     # checks the rendering set-up
     epos objects prepare meshes/ --out my_objects --units m    # your own meshes -> models, symmetries, fragments
 """

@@ -21,10 +21,11 @@ the symmetric ones and the others:
 
 Writes ``error_breakdown.md`` (the table), ``error_breakdown.json`` (the table's numbers, the settings and both
 BOP19 score sets) and ``error_breakdown_overlays.png`` (GT green, the network's estimates red, every image) to
-``--out``. On the LM-O development subset, with a model trained with configs/lmo.yaml:
+``--out``. On the LM-O development subset, with a model trained with configs/paper.yaml and configs/lmo.yaml
+(arguments after ``--`` follow the config, so a second ``-c`` composes):
 
-    python scripts/error_breakdown.py --ckpt CKPT --dataset LMO_DEV --config configs/lmo.yaml \\
-        -- --data.objects LMO_DEV/models --data.use_masks_visib false
+    python scripts/error_breakdown.py --ckpt CKPT --dataset LMO_DEV --config configs/paper.yaml \\
+        -- -c configs/lmo.yaml --data.objects LMO_DEV/models --data.use_masks_visib false
 """
 
 from __future__ import annotations
