@@ -19,7 +19,7 @@ from lightning.pytorch.callbacks import Timer
 
 from epos_lightning.cli import run_cli
 from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
-from epos_lightning.eval.breakdown import Breakdown, breakdown_rows, load_weights
+from epos_lightning.inference.breakdown import Breakdown, breakdown_rows, load_weights
 from epos_lightning.utils import write_json_atomic
 
 #: The columns of a scored checkpoint.
@@ -107,7 +107,7 @@ def score_checkpoints(config: str, extra: list[str], dataset: Path, ckpts: list[
                       ) -> list[dict]:
     """Scores of each (step, checkpoint, training seconds) on the BOP dataset's test split, one row of
     :data:`CURVE_COLUMNS` each: BOP19 ARs and, over all targets, the breakdown's IoU, fragment accuracy and median
-    share of correct correspondences (``epos_lightning.eval.breakdown``)."""
+    share of correct correspondences (``epos_lightning.inference.breakdown``)."""
     if not ckpts:
         return []
     cli = run_cli(["-c", config, *extra, "--trainer.logger=false", "--data.val_source", str(dataset),

@@ -38,7 +38,8 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
         lc.main([*common, "--budget-minutes", "1", *tiny(tmp_path)])
     with pytest.raises(SystemExit):  # other settings are another run
         lc.main([*common, "--budget-minutes", "1", "--resume", *tiny(tmp_path), "--model.lr", "0.1"])
-    assert lc.main([*common, "--budget-minutes", "2", "--resume", *tiny(tmp_path)]) == 0
+    # the horizon ends this sitting; the budget is only a bound, wide for a loaded machine
+    assert lc.main([*common, "--budget-minutes", "5", "--resume", *tiny(tmp_path)]) == 0
 
     with open(out / "learning_curve.csv", newline="") as f:
         rows = list(csv.DictReader(f))

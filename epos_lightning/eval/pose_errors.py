@@ -20,11 +20,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from epos_lightning.eval.protocol import VSD_TAUS
 from epos_lightning.geometry.camera import transform_points
 from epos_lightning.utils import check_intrinsics, check_shape
 
-#: BOP19 VSD misalignment tolerances, as fractions of the object diameter (``np.arange(0.05, 0.51, 0.05)``).
-VSD_TAUS = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))
 #: BOP19 VSD visibility tolerance (mm) for every dataset except ITODD (5 mm).
 VSD_DELTA_MM = 15.0
 

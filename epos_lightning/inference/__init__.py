@@ -6,7 +6,6 @@ from epos_lightning.inference.correspondences import (
     establish_correspondences,
     group_problems,
 )
-
 from epos_lightning.inference.estimator import PoseEstimates, PoseEstimator, StageTimes
 
 __all__ = ["Correspondences", "FittingProblems", "PoseEstimates", "PoseEstimator", "StageTimes",

@@ -41,7 +41,7 @@ class Correspondences:
     def __len__(self) -> int:
         return int(self.batch.shape[0])
 
-    def select(self, mask: torch.Tensor) -> "Correspondences":
+    def select(self, mask: torch.Tensor) -> Correspondences:
         return Correspondences(**{k: v[mask] for k, v in self.__dict__.items()})
 
 

@@ -40,7 +40,7 @@ class OracleNet(torch.nn.Module):
         self.num_objects, self.num_fragments = num_objects, num_fragments
         self._batch: dict | None = None
 
-    def set_batch(self, batch: dict) -> "OracleNet":
+    def set_batch(self, batch: dict) -> OracleNet:
         self._batch = batch
         return self
 

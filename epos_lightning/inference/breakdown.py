@@ -8,7 +8,7 @@ object, then over all objects, the symmetric ones and the others:
   3. correspondences of the inference path (``establish_correspondences`` with the model's tau_a, tau_b):
      the share of BOP19 target instances with at least 6 (the estimator's minimum) and 20 correct ones, and the
      median over targets of the share of correct ones among the object's correspondences (see
-     :mod:`epos_lightning.eval.diagnostics` for "correct": on the instance's visible cells, re-projected by its GT
+     :mod:`epos_lightning.inference.diagnostics` for "correct": on the instance's visible cells, re-projected by its GT
      pose within tau_r px, symmetry-aware);
   4. BOP19 AR_MSSD, AR_MSPD (and AR_VSD, AR with depth) of the network's poses, scored as pose validation does;
   5. optionally the same for poses fitted by the same estimator to GT-derived correspondences (``OracleNet``): what
@@ -29,7 +29,8 @@ import torch
 
 from epos_lightning.eval import Bop19Scores, score_records, valid_gt_mask
 from epos_lightning.eval.bop19 import Bop19Evaluator
-from epos_lightning.eval.diagnostics import (
+from epos_lightning.inference import establish_correspondences
+from epos_lightning.inference.diagnostics import (
     FixedOutputNet,
     PixelCounts,
     check_correspondences,
@@ -37,9 +38,7 @@ from epos_lightning.eval.diagnostics import (
     network_outputs,
     pixel_counts,
 )
-from epos_lightning.inference import establish_correspondences
 from epos_lightning.inference.oracle import OracleNet
-
 
 #: Correct-correspondence counts a target instance is checked against: the estimator's minimum, and more.
 MIN_CORRECT = (6, 20)

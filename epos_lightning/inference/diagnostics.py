@@ -114,7 +114,7 @@ class PixelCounts:
     fg_obj_ok: torch.Tensor
     frag_correct_obj_ok: torch.Tensor
 
-    def __add__(self, other: "PixelCounts") -> "PixelCounts":
+    def __add__(self, other: PixelCounts) -> PixelCounts:
         return PixelCounts(**{f.name: getattr(self, f.name) + getattr(other, f.name) for f in fields(self)})
 
     @staticmethod

@@ -1,4 +1,4 @@
-"""Diagnostics of the network (``eval.diagnostics``) and ``scripts/error_breakdown.py``.
+"""Diagnostics of the network (``inference.diagnostics``) and ``scripts/error_breakdown.py``.
 
 On GT maps rendered from known poses (procedural objects, two instances of one object in an image, and one LM-O
 development image with the symmetric eggbox and glue), oracle outputs must give IoU 1, fragment accuracy 1,
@@ -21,7 +21,8 @@ import trimesh
 
 from epos_lightning.eval import score_records, valid_gt_mask
 from epos_lightning.eval.bop19 import Bop19Evaluator
-from epos_lightning.eval.diagnostics import (
+from epos_lightning.inference import PoseEstimator, establish_correspondences
+from epos_lightning.inference.diagnostics import (
     FixedOutputNet,
     check_correspondences,
     instance_map_from_gt,
@@ -29,7 +30,6 @@ from epos_lightning.eval.diagnostics import (
     pixel_counts,
     symmetric_reprojection_error_px,
 )
-from epos_lightning.inference import PoseEstimator, establish_correspondences
 from epos_lightning.inference.oracle import oracle_output
 from epos_lightning.objects import furthest_point_fragments
 from epos_lightning.objects.procedural import procedural_objects
