@@ -25,12 +25,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import demo  # noqa: E402  (scripts/demo.py: the test set, training and scoring steps)
-
+from epos_lightning.data.synthesize import DEMO_TEST_SET
 from epos_lightning.errors import run_command
-from epos_lightning.objects.procedural import procedural_objects  # noqa: E402
-from epos_lightning.utils import atomic_path, read_json, split_extra_args, write_json_atomic  # noqa: E402
+from epos_lightning.objects.procedural import procedural_objects
+from epos_lightning.pipeline import make_test_set, predict_and_score, train
+from epos_lightning.utils import atomic_path, read_json, settings_digest, split_extra_args, write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+TEST_SET = DEMO_TEST_SET
 
 
 def group_ar(scores: dict) -> tuple[float | None, float | None]:
@@ -64,17 +66,17 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     own, extra = split_extra_args(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=demo.ROOT / "outputs" / "ablation")
-    p.add_argument("--config", default=str(demo.ROOT / "configs" / "demo.yaml"))
+    p.add_argument("--out", type=Path, default=ROOT / "outputs" / "ablation")
+    p.add_argument("--config", default=str(ROOT / "configs" / "demo.yaml"))
     p.add_argument("--fragments", type=int, nargs="+", default=[1, 16, 64])
-    p.add_argument("--demo-out", type=Path, default=demo.ROOT / "outputs" / "demo",
+    p.add_argument("--demo-out", type=Path, default=ROOT / "outputs" / "demo",
                    help="where make demo left its model (reused for the config's own n)")
     a = p.parse_args(own)
     sys.argv[1:] = []
     out = a.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     bop_root = out / "procedural_bop"
-    demo.make_test_set(bop_root, force=False)
+    make_test_set(bop_root, False, TEST_SET)
     config_text = Path(a.config).read_text()
     config_n = yaml.safe_load(config_text)["data"]["num_fragments"]
     demo_state_path = a.demo_out / "demo_state.json"
@@ -86,16 +88,16 @@ def main(argv: list[str] | None = None) -> int:
         state = read_json(state_path) if state_path.is_file() else {}
         # The config's own n is the demo's training: no override, so the same settings digest.
         run_extra = [*extra] if n == config_n else [*extra, "--data.num_fragments", str(n)]
-        if n == config_n and demo_trained.get("digest") == demo.settings_digest(config_text, run_extra):
+        if n == config_n and demo_trained.get("digest") == settings_digest(config_text, run_extra):
             state["train"] = demo_trained
-        trained = demo.train(a.config, run, run_extra, state)
+        trained = train(a.config, run, run_extra, state)
         for regression in (True, False):
             key = f"results_regression_{regression}"
             res = state.get(key)
             if not res or res.get("checkpoint") != trained["checkpoint"]:
-                res = demo.predict_and_score(a.config, run / f"results_regression_{regression}", bop_root,
-                                             [*run_extra, "--model.use_regression", str(regression).lower()],
-                                             trained, names={m.obj_id: m.name for m in procedural_objects()})
+                res = predict_and_score(a.config, run / f"results_regression_{regression}", bop_root,
+                                        [*run_extra, "--model.use_regression", str(regression).lower()],
+                                        trained, names={m.obj_id: m.name for m in procedural_objects()})
                 state[key] = res
                 write_json_atomic(state_path, state)
             ar_sym, ar_other = group_ar(res["scores"])

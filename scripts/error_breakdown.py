@@ -13,7 +13,7 @@ the symmetric ones and the others:
   3. correspondences of the inference path (``establish_correspondences`` with the model's tau_a, tau_b):
      the share of BOP19 target instances with at least 6 (the estimator's minimum) and 20 correct ones, and the
      median over targets of the share of correct ones among the object's correspondences (see
-     ``epos_lightning.eval.diagnostics`` for "correct": on the instance's visible cells, re-projected by its GT
+     ``epos_lightning.inference.diagnostics`` for "correct": on the instance's visible cells, re-projected by its GT
      pose within tau_r px, symmetry-aware);
   4. BOP19 AR_MSSD, AR_MSPD (and AR_VSD, AR with depth) of the network's poses, scored as pose validation does;
   5. the same for poses fitted by the same estimator to GT-derived correspondences (``OracleNet``): what the
@@ -32,18 +32,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import torch
 
-from epos_lightning.bop.io import write_image
-from epos_lightning.cli import run_cli
 from epos_lightning.errors import run_command
-from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
-from epos_lightning.eval.breakdown import MIN_CORRECT, Breakdown, breakdown_rows, format_table, json_ready, load_weights
-from epos_lightning.utils import split_extra_args, write_json_atomic, write_text_atomic
-from epos_lightning.vis import overlay_grid
+from epos_lightning.pipeline import error_breakdown
+from epos_lightning.utils import split_extra_args
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,57 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:
         p.error(f"--device: {a.device!r}: {e}")
     sys.argv[1:] = []  # LightningCLI gets its arguments from us; it warns when the command line has others too
-    dataset = str(a.dataset.resolve())
-    cli = run_cli(["-c", a.config, *extra, "--trainer.logger=false", "--data.val_source", dataset,
-                   "--data.val_split", a.split, "--data.predict_source", dataset], run=False)
-    module, dm = cli.model, cli.datamodule
-    step = load_weights(module, a.ckpt)
-    module.to(device).eval()
-    loader = dm.predict_dataloader()
-    bop = getattr(loader.dataset, "bop", None)
-    if bop is None:
-        raise ValueError("--dataset: the images need BOP ground truth; data.predict_camera (an image folder) "
-                         "was given among the extra arguments")
-    with_depth = all(bop.has_depth(k) for k in loader.dataset.keys)
-    evaluator = Bop19Evaluator(dm.models, im_width=dm.image_width,
-                               error_types=("vsd", "mssd", "mspd") if with_depth else ("mssd", "mspd"))
-    notes = [] if with_depth else [NOTE_VSD_NEEDS_DEPTH]
-    acc = Breakdown(module, evaluator, dm.stride, a.tau_r_px)
-    print(f"error breakdown of {a.ckpt} (step {step}) on {len(loader.dataset)} images of {a.dataset / a.split} "
-          f"at {dm.image_width}x{dm.image_height}, {dm.num_objects} objects, {dm.num_fragments} fragments")
-    t = time.perf_counter()
-    try:
-        for batch in loader:
-            batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-            acc.add(batch)
-            print(f"  {acc.images}/{len(loader.dataset)} images, {time.perf_counter() - t:.1f} s", flush=True)
-        if acc.pixels is None:
-            raise ValueError(f"--dataset: {a.dataset / a.split}: no images")
-        if not acc.instance_correct:
-            raise ValueError(f"--dataset: {a.dataset / a.split}: no BOP19 target of the model's objects "
-                             f"{dm.obj_ids} in any image")
-        net, oracle = acc.scores(notes)
-        rows = breakdown_rows(acc, net, oracle)
-        table = format_table(rows, with_depth)
-        out = a.out.resolve()
-        overlays = out / "error_breakdown_overlays.png"
-        write_image(overlays, overlay_grid(acc.panels, columns=4))
-    finally:
-        evaluator.close()
-    hp = module.hparams
-    header = (f"Error breakdown: {a.ckpt} (step {step}) on {a.dataset / a.split}, {acc.images} images at "
-              f"{dm.image_width}x{dm.image_height}; tau_a {hp.tau_a}, tau_b {hp.tau_b}, tau_r {a.tau_r_px} px; "
-              "percent; AR pooled over each row's targets; IoU of a group is the mean of its objects'")
-    report = "\n".join([header, "", table, ""] + [f"note: {n}" for n in notes]) + "\n"
-    write_text_atomic(out / "error_breakdown.md", report)
-    write_json_atomic(out / "error_breakdown.json", json_ready({
-        "checkpoint": str(a.ckpt), "global_step": step, "dataset": str(a.dataset), "split": a.split,
-        "config": a.config, "extra_arguments": extra, "images": acc.images,
-        "image_size": [dm.image_width, dm.image_height], "tau_a": hp.tau_a, "tau_b": hp.tau_b,
-        "tau_r_px": a.tau_r_px, "min_correct": list(MIN_CORRECT), "rows": rows, "notes": notes,
-        "network_scores": net.to_dict(), "oracle_scores": oracle.to_dict(), "overlays": str(overlays)}))
-    print(report)
-    print(f"wrote {out / 'error_breakdown.md'}, {out / 'error_breakdown.json'}, {overlays}")
+    error_breakdown(a.ckpt, a.dataset, a.config, extra, a.out, split=a.split, device=device, tau_r_px=a.tau_r_px)
     return 0
 
 

@@ -8,7 +8,7 @@ Trains ``--config`` (plus the extra arguments) for ``--budget-minutes`` of train
 steps ``first_step * 2^k``; then scores every new checkpoint on the test set (default: the demo's, written to
 ``OUT/procedural_bop`` as ``make demo`` writes it; ``--dataset`` takes any BOP dataset of the config's objects):
 BOP19 AR, AR_VSD, AR_MSSD, AR_MSPD, object IoU, fragment accuracy and the median share of correct correspondences
-per target (``epos_lightning.eval.breakdown``), against training images seen and training minutes. Writes
+per target (``epos_lightning.inference.breakdown``), against training images seen and training minutes. Writes
 ``OUT/learning_curve.csv`` and ``OUT/learning_curve.png`` (AR and the pixel metrics against images seen, log x).
 
 ``--resume`` continues the run in ``OUT`` from its newest checkpoint (the same config and arguments, else it is

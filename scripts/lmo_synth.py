@@ -20,12 +20,11 @@ import os
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import demo  # noqa: E402  (the training and scoring steps)
-import error_breakdown  # noqa: E402
-
 from epos_lightning.errors import run_command
-from epos_lightning.utils import dataset_argument, read_json, split_extra_args, write_json_atomic  # noqa: E402
+from epos_lightning.pipeline import error_breakdown, predict_and_score, report, train
+from epos_lightning.utils import dataset_argument, read_json, split_extra_args, write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # The LM-O objects by obj_id (BOP names).
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
@@ -46,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--dataset", default=None,
                    help="the BOP dataset to score on (its test split and models/); default $EPOS_LMO_DEV")
-    p.add_argument("--config", default=str(demo.ROOT / "configs" / "lmo_synth.yaml"))
+    p.add_argument("--config", default=str(ROOT / "configs" / "lmo_synth.yaml"))
     p.add_argument("--out", type=Path, default=None, help="default: outputs/lmo_synth_<preset>[_scratch]")
     p.add_argument("--scratch", action="store_true", help="no ImageNet weights: random initialisation")
     a = p.parse_args(own)
@@ -55,22 +54,21 @@ def main(argv: list[str] | None = None) -> int:
     if a.preset == "gpu":
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     name = f"lmo_synth_{a.preset}" + ("_scratch" if a.scratch else "")
-    out = (a.out or demo.ROOT / "outputs" / name).resolve()
+    out = (a.out or ROOT / "outputs" / name).resolve()
     out.mkdir(parents=True, exist_ok=True)
     args = [*PRESETS[a.preset], "--data.objects", str(a.dataset / "models"), "--data.val_source", str(a.dataset),
             *(["--model.backbone_weights", "null"] if a.scratch else []), *extra]
     state_path = out / "demo_state.json"
     state = read_json(state_path) if state_path.is_file() else {}
-    trained = demo.train(a.config, out, args, state)
+    trained = train(a.config, out, args, state)
     res = state.get("results")
     if not res or res.get("checkpoint") != trained["checkpoint"]:
-        res = demo.predict_and_score(a.config, out / "results", a.dataset, args, trained, dataset_name="lmo",
-                                     names=LMO_NAMES)
+        res = predict_and_score(a.config, out / "results", a.dataset, args, trained, dataset_name="lmo",
+                                names=LMO_NAMES)
         state["results"] = res
         write_json_atomic(state_path, state)
-    error_breakdown.main(["--ckpt", trained["checkpoint"], "--dataset", str(a.dataset), "--config", a.config,
-                          "--out", str(out / "error_breakdown"), "--", *args])
-    print(demo.report(state, out, title=f"LM-O from meshes ({name})"))
+    error_breakdown(Path(trained["checkpoint"]), a.dataset, a.config, args, out / "error_breakdown")
+    print(report(state, out, title=f"LM-O from meshes ({name})"))
     return 0
 
 

@@ -14,7 +14,7 @@ def test_ablation_reuses_the_demo_model_and_writes_the_table(tmp_path, monkeypat
     ablate = load_script("ablate_fragments")
     small = dict(demo.TEST_SET, num_scenes=1, images_per_scene=2, width=160, height=120, distance_mm=(250.0, 400.0))
     monkeypatch.setattr(demo, "TEST_SET", small)
-    monkeypatch.setattr(ablate.demo, "TEST_SET", small)
+    monkeypatch.setattr(ablate, "TEST_SET", small)
     monkeypatch.setattr(sys, "argv", ["ablate_fragments.py"])
     tiny = ["--", "--data.image_width", "64", "--data.image_height", "48", "--trainer.max_steps", "2",
             "--data.train_samples", "4", "--data.batch_size", "2", "--data.val_samples", "2",
