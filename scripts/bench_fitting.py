@@ -5,7 +5,8 @@ Every method runs in this one process at 4 px and 400 iterations. Several instan
 all peers sequentially, removing the whole pixels of each instance's inliers before the next fit (the lesson of
 the bench README); ours does it batched inside :func:`epos_lightning.fitting.fit_poses`. Accuracy uses the
 symmetry-aware MSPD/MSSD with the BOP thresholds, estimates matched greedily by score to the GT instances of
-their problem, recall over all GT instances. Each method runs ``--repeat`` times (3), interleaved with the others,
+their problem, recall over all GT instances, all computed by the package's BOP19 code
+(:mod:`epos_lightning.fitting.benchmark`). Each method runs ``--repeat`` times (3), interleaved with the others,
 and the fastest run counts, so that a slow phase of a shared machine does not decide a ratio.
 
     python scripts/bench_fitting.py [--data PATH] [--fresh 100] [--fresh-seeds 1,2,3] [--no-public]
@@ -21,198 +22,24 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from epos_lightning.geometry.rotations import random_rotation
 from epos_lightning.errors import run_command
 from epos_lightning.fitting import fit_poses
+from epos_lightning.fitting.benchmark import (
+    ProblemSet,
+    by_level,
+    collect_estimates,
+    evaluate,
+    generate_problems,
+    load_npz,
+    problem_batches,
+)
 
 REPO = Path(__file__).resolve().parents[1]
-MSPD_THR = np.arange(5, 55, 5, dtype=np.float64)
-MSSD_THR = np.arange(1, 11, dtype=np.float64) * 0.05
-
-
-@dataclass
-class ProblemSet:
-    name: str
-    K: np.ndarray
-    obj_pts: list[np.ndarray]
-    obj_syms: list[np.ndarray]
-    obj_diam: np.ndarray
-    prob_obj: np.ndarray
-    prob_level: np.ndarray
-    gt: list[tuple[np.ndarray, np.ndarray]]  # per problem: R (M,3,3), t (M,3)
-    corr: list[dict] = field(default_factory=list)  # per problem: uv, xyz, conf, pix
-    within_tau: np.ndarray | None = None  # per problem: share of correspondences within tau px of the GT
-
-
-def load_npz(path: Path) -> ProblemSet:
-    d = np.load(path)
-    off, goff = d["corr_off"], d["gt_off"]
-    n_obj = len(d["obj_names"])
-    ps = ProblemSet("public", d["K"], [d[f"obj{o}_pts"].astype(np.float64) for o in range(n_obj)],
-                    [d[f"obj{o}_syms"].astype(np.float64) for o in range(n_obj)], d["obj_diam"].astype(np.float64),
-                    d["prob_obj"], d["prob_level"],
-                    [(d["gt_R"][goff[p]:goff[p + 1]], d["gt_t"][goff[p]:goff[p + 1]]) for p in range(len(off) - 1)],
-                    within_tau=d["prob_within_tau"].astype(np.float64))
-    for p in range(len(off) - 1):
-        s, e = off[p], off[p + 1]
-        ps.corr.append(dict(uv=d["uv"][s:e].astype(np.float64), xyz=d["xyz"][s:e].astype(np.float64),
-                            conf=d["conf"][s:e].astype(np.float64), pix=d["pix"][s:e].astype(np.int64)))
-    return ps
-
-
-
-#: The difficulty levels of the public set (``../shared/bench/README.md``): share of outlier pixels, instances per
-#: problem, and the share of problems at that level.
-LEVELS = {"L0_easy": ((0.0, 0.2), (1, 1), 0.20), "L1_mid": ((0.2, 0.5), (1, 1), 0.20),
-          "L2_hard": ((0.5, 0.7), (1, 1), 0.20), "L3_extreme": ((0.7, 0.8), (1, 1), 0.15),
-          "L4_multi": ((0.0, 0.6), (2, 3), 0.25)}
-
-
-def generate_problems(base: ProblemSet, n: int, seed: int, width: int = 640, height: int = 480,
-                      tau: float = 4.0) -> ProblemSet:
-    """Fresh problems on the public set's objects, at the public set's difficulty levels (``LEVELS``): random
-    poses, stride-2 pixels of the projected surface samples (nearest sample per pixel), 2D/3D noise, every
-    symmetric alternative of a pixel (discrete symmetries, or 8 of the continuous ones), outlier pixels with 1-2
-    random model points. ``within_tau`` records, per problem, the share of correspondences that re-project
-    within ``tau`` px under the GT pose of their alternative (the inlier share the fitter meets)."""
-    rng = np.random.default_rng(seed)
-    K = base.K
-    names = list(LEVELS)
-    out = ProblemSet("fresh", K, base.obj_pts, base.obj_syms, base.obj_diam, np.zeros(n, np.int32),
-                     np.empty(n, dtype="<U10"), [])
-    out.within_tau = np.zeros(n)
-    for p in range(n):
-        level = names[int(rng.choice(len(names), p=[LEVELS[k][2] for k in names]))]
-        (f_lo, f_hi), (i_lo, i_hi), _ = LEVELS[level]
-        o = int(rng.integers(len(base.obj_pts)))
-        pts = base.obj_pts[o]
-        syms = base.obj_syms[o]
-        ninst = int(rng.integers(i_lo, i_hi + 1))
-        out_frac = float(rng.uniform(f_lo, f_hi))
-        sig2, sig3 = float(rng.uniform(0.5, 2.5)), float(rng.uniform(0.5, 2.0))
-        Rs, ts, uv, xyz, pix = [], [], [], [], []
-        within = 0
-        used = set()
-        for _ in range(ninst):
-            R = random_rotation(rng)
-            t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(450, 1100)])
-            Rs.append(R)
-            ts.append(t)
-            # Dense-ish surface samples: jitter the 500 points to fill the silhouette.
-            dense = np.repeat(pts, 8, 0) + rng.normal(size=(len(pts) * 8, 3)) * 3.0
-            Xc = dense @ R.T + t
-            proj = Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
-            cell = np.round((proj - 0.5) / 2).astype(int)
-            key = cell[:, 1] * 1000 + cell[:, 0]
-            order = np.argsort(Xc[:, 2])  # nearest first
-            _, first = np.unique(key[order], return_index=True)
-            sel = order[first]
-            for i in sel:
-                cu, cv = cell[i] * 2 + 0.5
-                if not (0 <= cu < width and 0 <= cv < height):
-                    continue
-                pid = int(cv) * width + int(cu)
-                if pid in used:
-                    continue
-                used.add(pid)
-                # The model point that projects to this pixel centre (approximately: the sample's own point).
-                x0 = dense[i]
-                alts = syms if len(syms) <= 8 else syms[rng.choice(len(syms), 8, replace=False)]
-                if rng.random() < out_frac:
-                    for _a in range(int(rng.integers(1, 3))):
-                        uv.append(proj[i] * 0 + [cu, cv])
-                        xyz.append(pts[rng.integers(len(pts))] + rng.normal(size=3) * 5)
-                        pix.append(pid)
-                    continue
-                for S in alts:
-                    # Alternative model point x' with S x' = x, i.e. x' = S^-1 x.
-                    Sinv = np.linalg.inv(S)
-                    xa = Sinv[:3, :3] @ x0 + Sinv[:3, 3] + rng.normal(size=3) * sig3
-                    u = proj[i] + rng.normal(size=2) * sig2
-                    uv.append(u)
-                    xyz.append(xa)
-                    pix.append(pid)
-                    c = R @ (S[:3, :3] @ xa + S[:3, 3]) + t  # under the GT pose of this alternative
-                    within += int(np.linalg.norm(c[:2] / c[2] * [K[0, 0], K[1, 1]] + K[:2, 2] - u) < tau)
-        if not uv:
-            uv, xyz, pix = [[0.0, 0.0]], [[0.0, 0.0, 0.0]], [0]
-        uv, xyz = np.asarray(uv, np.float64), np.asarray(xyz, np.float64)
-        conf = rng.uniform(0.2, 1.0, size=len(uv))
-        out.corr.append(dict(uv=uv, xyz=xyz, conf=conf, pix=np.asarray(pix, np.int64)))
-        out.prob_obj[p] = o
-        out.prob_level[p] = level
-        out.within_tau[p] = within / len(uv)
-        out.gt.append((np.array(Rs), np.array(ts)))
-    return out
-
-
-# --------------------------------------------------------------------------------------------------- metrics
-
-def _mspd_mssd(R_e, t_e, R_g, t_g, pts, syms, K):
-    """Symmetry-aware MSPD (px) and MSSD (mm) of one estimate against one GT pose."""
-    pe = pts @ R_e.T + t_e
-    ue = pe[:, :2] / pe[:, 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]
-    Rg = R_g @ syms[:, :3, :3]  # (S, 3, 3)
-    tg = (R_g @ syms[:, :3, 3:]).squeeze(-1) + t_g
-    pg = np.einsum("sij,nj->sni", Rg, pts) + tg[:, None, :]
-    ug = pg[..., :2] / pg[..., 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]
-    mspd = np.linalg.norm(ug - ue[None], axis=-1).max(-1).min()
-    mssd = np.linalg.norm(pg - pe[None], axis=-1).max(-1).min()
-    return mspd, mssd
-
-
-def evaluate(ps: ProblemSet, estimates: list[list[tuple[np.ndarray, np.ndarray, float]]],
-             problems: list[int] | None = None):
-    """Recall at the BOP thresholds with greedy matching by score, per problem (all, or ``problems``)."""
-    problems = range(len(estimates)) if problems is None else problems
-    n_gt = sum(len(ps.gt[p][0]) for p in problems)
-    hits_p = np.zeros(len(MSPD_THR))
-    hits_s = np.zeros(len(MSSD_THR))
-    succ_p = succ_s = 0
-    for p in problems:
-        ests = estimates[p]
-        R_g, t_g = ps.gt[p]
-        o = ps.prob_obj[p]
-        diam = ps.obj_diam[o]
-        ests = sorted(ests, key=lambda e: -e[2])
-        if not ests:
-            continue
-        E = np.array([[_mspd_mssd(Re, te, R_g[g], t_g[g], ps.obj_pts[o], ps.obj_syms[o], ps.K)
-                       for g in range(len(R_g))] for Re, te, _ in ests])  # (n_est, n_gt, 2)
-        for which, thrs, hits in ((0, MSPD_THR, hits_p), (1, MSSD_THR * diam, hits_s)):
-            for k, thr in enumerate(list(thrs) + [10.0 if which == 0 else 0.1 * diam]):
-                used = np.zeros(len(R_g), bool)
-                m = 0
-                for e in range(len(ests)):
-                    err = np.where(used, np.inf, E[e, :, which])
-                    g = int(err.argmin())
-                    if err[g] < thr:
-                        used[g] = True
-                        m += 1
-                if k < len(thrs):
-                    hits[k] += m
-                elif which == 0:
-                    succ_p += m
-                else:
-                    succ_s += m
-    return dict(mspd10=succ_p / n_gt, mssd01=succ_s / n_gt, ar_mspd=hits_p.mean() / n_gt,
-                ar_mssd=hits_s.mean() / n_gt)
-
-
-def by_level(ps: ProblemSet, estimates) -> dict[str, dict]:
-    """``evaluate`` per difficulty level, with the level's problem count and mean share within tau."""
-    out = {}
-    for level in sorted(set(ps.prob_level.tolist())):
-        problems = [p for p in range(len(ps.corr)) if ps.prob_level[p] == level]
-        out[level] = dict(evaluate(ps, estimates, problems), problems=len(problems),
-                          within_tau=float(np.mean(ps.within_tau[problems])) if ps.within_tau is not None else None)
-    return out
 
 
 # --------------------------------------------------------------------------------------------------- methods
@@ -290,53 +117,19 @@ def _run_peer(ps, fit_one):
     return ests, np.array(times), time.process_time() - c0
 
 
-def run_ours(ps, device="cpu", dtype=torch.float32, bucket_budget=60000, **params):
-    """All problems batched, in buckets of similar size (padding waste stays small)."""
-    n = np.array([len(c["uv"]) for c in ps.corr])
-    order = np.argsort(n)
-    buckets, cur = [], []
-    for p in order:
-        if cur and n[p] * (len(cur) + 1) > bucket_budget:
-            buckets.append(cur)
-            cur = []
-        cur.append(p)
-    if cur:
-        buckets.append(cur)
-    ests = [None] * len(ps.corr)
-    batches = []
-    for b in buckets:
-        N = int(n[b].max())
-        B = len(b)
-        u = np.zeros((B, N, 2))
-        X = np.zeros((B, N, 3))
-        cf = np.zeros((B, N))
-        pix = np.zeros((B, N), np.int64)
-        v = np.zeros((B, N), bool)
-        for i, p in enumerate(b):
-            c = ps.corr[p]
-            m = len(c["uv"])
-            u[i, :m], X[i, :m], cf[i, :m], pix[i, :m], v[i, :m] = c["uv"], c["xyz"], c["conf"], c["pix"], True
-        kw = dict(dtype=dtype, device=device)
-        batches.append((b, torch.tensor(u, **kw), torch.tensor(X, **kw), torch.tensor(cf, **kw),
-                        torch.tensor(pix, device=device), torch.tensor(ps.K, **kw).expand(B, 3, 3),
-                        torch.tensor([len(ps.gt[p][0]) for p in b], device=device), torch.tensor(v, device=device)))
+def run_ours(ps, device="cpu", dtype=torch.float32, **params):
+    """All problems batched (``problem_batches``); returns the estimates, wall and CPU seconds of the fitting."""
+    batches = problem_batches(ps, device, dtype)
     if device != "cpu":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
     c0 = time.process_time()
-    results = []
-    for b, u, X, cf, pix, K, mi, v in batches:
-        results.append((b, fit_poses(u, X, cf, pix, K, mi, v, **params)))
+    results = [(b, fit_poses(**args, **params)) for b, args in batches]
     if device != "cpu":
         torch.cuda.synchronize()
     total = time.perf_counter() - t0
     cpu = time.process_time() - c0
-    for b, r in results:
-        R, t, s, f = (x.cpu().double().numpy() if x.is_floating_point() else x.cpu().numpy()
-                      for x in (r.R_m2c, r.t_m2c, r.score, r.found))
-        for i, p in enumerate(b):
-            ests[p] = [(R[i, k], t[i, k], s[i, k]) for k in range(R.shape[1]) if f[i, k]]
-    return ests, total, cpu
+    return collect_estimates(ps, results), total, cpu
 
 
 def _with_median(ests, times, cpu):
@@ -362,8 +155,8 @@ def measure(ps: ProblemSet, methods: list[str], variants: list[str], repeat: int
         for dev in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
             for variant in variants:
                 lo, sampler, conf = (variant.split("/") + ["", ""])[:3]
-                kw = dict(local_optimization=lo, sampler=sampler or "uniform",
-                          confidence=float(conf) if conf else None)
+                kw = {"local_optimization": lo, "sampler": sampler or "uniform",
+                          "confidence": float(conf) if conf else None}
                 run_ours(ps, device=dev, **kw)  # warm-up (allocator, kernels)
                 name = f"ours_{lo}_{kw['sampler']}" + (f"_conf{conf}" if conf else "") + f"_{dev}"
                 runs.append((name, lambda dev=dev, kw=kw: _batched(*run_ours(ps, device=dev, **kw))))
@@ -376,8 +169,8 @@ def measure(ps: ProblemSet, methods: list[str], variants: list[str], repeat: int
             speed = tot if name.endswith("_cuda") else cpu
             if name not in best or speed < best[name][0]:
                 best[name] = (speed, med, tot, cpu)
-    return [dict(name=name, overall=metrics[name][0], levels=metrics[name][1], med=best[name][1],
-                 total=best[name][2], cpu=best[name][3]) for name, _ in runs]
+    return [{"name": name, "overall": metrics[name][0], "levels": metrics[name][1], "med": best[name][1],
+                 "total": best[name][2], "cpu": best[name][3]} for name, _ in runs]
 
 
 def print_set(ps: ProblemSet, rows: list[dict]) -> None:
