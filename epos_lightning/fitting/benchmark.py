@@ -44,7 +44,7 @@ class ProblemSet:
         prob_obj, prob_level: per problem, the object index and the difficulty level (a key of ``LEVELS``).
         gt: per problem, R (M, 3, 3) and t (M, 3) of its M instances.
         corr: per problem, "uv" (N, 2) px, "xyz" (N, 3) mm, "conf" (N,), "pix" (N,) pixel ids (all alternatives of
-            a pixel share one).
+            a pixel share one), "kind" (N,) 0 correct, 1 correct up to a symmetry, 2 outlier.
         within_tau: per problem, the share of correspondences within tau px of the GT (the inlier share the fitter
             meets), when known.
     """
@@ -77,84 +77,138 @@ def load_npz(path: str | Path) -> ProblemSet:
     for p in range(len(off) - 1):
         s, e = off[p], off[p + 1]
         ps.corr.append({"uv": d["uv"][s:e].astype(np.float64), "xyz": d["xyz"][s:e].astype(np.float64),
-                        "conf": d["conf"][s:e].astype(np.float64), "pix": d["pix"][s:e].astype(np.int64)})
+                        "conf": d["conf"][s:e].astype(np.float64), "pix": d["pix"][s:e].astype(np.int64),
+                        "kind": d["kind"][s:e].astype(np.int8)})
     return ps
 
 
 def generate_problems(base: ProblemSet, n: int, seed: int, width: int = 640, height: int = 480,
-                      tau: float = 4.0) -> ProblemSet:
-    """Fresh problems on the objects of ``base``, at the public set's difficulty levels (``LEVELS``): random
-    poses, stride-2 pixels of the projected surface samples (nearest sample per pixel), 2D/3D noise, every
-    symmetric alternative of a pixel (discrete symmetries, or 8 of the continuous ones), outlier pixels with 1-2
-    random model points. ``within_tau`` records, per problem, the share of correspondences that re-project
-    within ``tau`` px under the GT pose of their alternative (the inlier share the fitter meets)."""
+                      tau: float = 4.0, max_pixels: int = 350) -> ProblemSet:
+    """Fresh problems on the objects of ``base``, built like the public set (``../shared/bench/README.md``).
+
+    Per problem: a difficulty level drawn with the shares of ``LEVELS``, an object, 1-3 instances at random
+    poses (depth 400-1200 mm, centre inside the image) and 2D/3D noise (sigma 1-2 px, 0.5-2 mm). Each instance
+    covers the stride-2 pixels its surface samples project to (nearest first, also between instances), part of it
+    cut off by a random straight occluder edge in a third of the instances; at most ``max_pixels`` of them (a
+    random choice) carry correspondences. At such a pixel sits the correspondence of its true model point (the
+    identity alternative, at 95 % of the pixels) and, for a symmetric object, those of a few symmetric
+    alternatives chosen per problem (each at half of the pixels), as from a network that spreads its fragment
+    probabilities over the symmetric parts of the surface. Outliers (model surface points unrelated to the pixel)
+    make up the level's share of all correspondences, 80 % of them at object pixels and the rest at pixels of a
+    band around the silhouette. Confidences are informative to a degree drawn per problem (sometimes inverted).
+
+    ``within_tau`` records, per problem, the share of correspondences that re-project within ``tau`` px under
+    the GT pose of their alternative (the inlier share the fitter meets); each correspondence's ``kind`` is 0
+    (identity), 1 (symmetric alternative) or 2 (outlier), as in the public set.
+    """
     rng = np.random.default_rng(seed)
     K = base.K
+    f = np.array([K[0, 0], K[1, 1]])
     names = list(LEVELS)
     out = ProblemSet("fresh", K, base.obj_pts, base.obj_syms, base.obj_diam, np.zeros(n, np.int32),
                      np.empty(n, dtype="<U10"), [])
     out.within_tau = np.zeros(n)
+
+    def project(Xc):
+        return Xc[:, :2] / Xc[:, 2:] * f + K[:2, 2]
+
     for p in range(n):
         level = names[int(rng.choice(len(names), p=[LEVELS[k][2] for k in names]))]
         (f_lo, f_hi), (i_lo, i_hi), _ = LEVELS[level]
         o = int(rng.integers(len(base.obj_pts)))
-        pts = base.obj_pts[o]
-        syms = base.obj_syms[o]
-        ninst = int(rng.integers(i_lo, i_hi + 1))
-        out_frac = float(rng.uniform(f_lo, f_hi))
-        sig2, sig3 = float(rng.uniform(0.5, 2.5)), float(rng.uniform(0.5, 2.0))
-        Rs, ts, uv, xyz, pix = [], [], [], [], []
-        within = 0
-        used = set()
-        for _ in range(ninst):
+        pts, syms = base.obj_pts[o], base.obj_syms[o]
+        sig2, sig3 = float(rng.uniform(1.0, 2.0)), float(rng.uniform(0.5, 2.0))
+        n_alt = min(len(syms) - 1, int(rng.integers(1, 4)))
+        alt_syms = syms[1 + rng.choice(len(syms) - 1, n_alt, replace=False)] if n_alt > 0 else syms[:0]
+        owner = {}  # pixel id -> (instance, model point, projection), nearest instance first
+        Rs, ts = [], []
+        for _ in range(int(rng.integers(i_lo, i_hi + 1))):
             R = random_rotation(rng)
-            t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(450, 1100)])
+            z = rng.uniform(400, 1200)
+            c = rng.uniform([0.15 * width, 0.15 * height], [0.85 * width, 0.85 * height])
+            t = np.array([*((c - K[:2, 2]) / f * z), z])
             Rs.append(R)
             ts.append(t)
-            # Dense-ish surface samples: jitter the points to fill the silhouette.
+            # Dense-ish surface samples: jittered copies of the points fill the silhouette.
             dense = np.repeat(pts, 8, 0) + rng.normal(size=(len(pts) * 8, 3)) * 3.0
             Xc = dense @ R.T + t
-            proj = Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
-            cell = np.round((proj - 0.5) / 2).astype(int)
-            key = cell[:, 1] * 1000 + cell[:, 0]
-            order = np.argsort(Xc[:, 2])  # nearest first
-            _, first = np.unique(key[order], return_index=True)
-            for i in order[first]:
-                cu, cv = cell[i] * 2 + 0.5
-                if not (0 <= cu < width and 0 <= cv < height):
+            proj = project(Xc)
+            cell = np.round((proj - 0.5) / 2).astype(np.int64)
+            inside = (cell[:, 0] >= 0) & (cell[:, 0] * 2 < width) & (cell[:, 1] >= 0) & (cell[:, 1] * 2 < height)
+            order = np.argsort(Xc[:, 2])
+            order = order[inside[order]]
+            _, first = np.unique(cell[order, 1] * width + cell[order, 0], return_index=True)
+            sel = order[first]
+            if rng.random() < 1 / 3:  # an occluder edge hides up to 45 % of the instance
+                normal = rng.normal(size=2)
+                side = (proj[sel] - proj[sel].mean(0)) @ normal
+                sel = sel[side <= np.quantile(side, 1 - rng.uniform(0, 0.45))]
+            for i in sel:
+                pid = int(cell[i, 1] * 2) * width + int(cell[i, 0] * 2)
+                if pid not in owner or Xc[i, 2] < owner[pid][3]:
+                    owner[pid] = (len(Rs) - 1, dense[i], proj[i], Xc[i, 2])
+        # At most ``max_pixels`` of each instance's visible pixels carry correspondences (a random choice).
+        inst_of = np.array([v[0] for v in owner.values()], np.int64)
+        kept = np.zeros(len(owner), bool)
+        for k in range(len(Rs)):
+            mine = np.flatnonzero(inst_of == k)
+            kept[rng.permutation(mine)[:max_pixels]] = True
+        uv, xyz, pix, kind, within = [], [], [], [], 0
+        for (pid, (k, x0, u0, _)), keep in zip(owner.items(), kept):
+            if not keep:
+                continue
+            for a, S in enumerate([np.eye(4), *alt_syms]):
+                if rng.random() >= (0.95 if a == 0 else 0.5):
                     continue
-                pid = int(cv) * width + int(cu)
-                if pid in used:
-                    continue
-                used.add(pid)
-                x0 = dense[i]  # the model point that projects to this pixel centre (approximately)
-                alts = syms if len(syms) <= 8 else syms[rng.choice(len(syms), 8, replace=False)]
-                if rng.random() < out_frac:
-                    for _a in range(int(rng.integers(1, 3))):
-                        uv.append([cu, cv])
-                        xyz.append(pts[rng.integers(len(pts))] + rng.normal(size=3) * 5)
-                        pix.append(pid)
-                    continue
-                for S in alts:
-                    # Alternative model point x' with S x' = x, i.e. x' = S^-1 x.
-                    Sinv = np.linalg.inv(S)
-                    xa = Sinv[:3, :3] @ x0 + Sinv[:3, 3] + rng.normal(size=3) * sig3
-                    u = proj[i] + rng.normal(size=2) * sig2
-                    uv.append(u)
-                    xyz.append(xa)
-                    pix.append(pid)
-                    c = R @ (S[:3, :3] @ xa + S[:3, 3]) + t  # under the GT pose of this alternative
-                    within += int(np.linalg.norm(c[:2] / c[2] * [K[0, 0], K[1, 1]] + K[:2, 2] - u) < tau)
+                # The alternative x' with S x' = x0 is correct under the symmetric GT pose R S.
+                Sinv = np.linalg.inv(S)
+                xa = Sinv[:3, :3] @ x0 + Sinv[:3, 3] + rng.normal(size=3) * sig3
+                u = u0 + rng.normal(size=2) * sig2
+                c = Rs[k] @ (S[:3, :3] @ xa + S[:3, 3]) + ts[k]
+                within += int(np.linalg.norm(project(c[None])[0] - u) < tau)
+                uv.append(u)
+                xyz.append(xa)
+                pix.append(pid)
+                kind.append(0 if a == 0 else 1)
+        n_in = len(uv)
+        out_frac = float(rng.uniform(f_lo, f_hi))
+        n_out = int(round(n_in * out_frac / (1 - out_frac)))
+        obj_pix = np.array(list(owner), np.int64)[kept]
+        band = _band_pixels(obj_pix, width, height)
+        for _ in range(n_out):
+            on_object = rng.random() < 0.8 or len(band) == 0
+            pid = int(obj_pix[rng.integers(len(obj_pix))] if on_object else band[rng.integers(len(band))])
+            uv.append(np.array([pid % width, pid // width], np.float64) + rng.normal(size=2) * sig2)
+            xyz.append(pts[rng.integers(len(pts))] + rng.normal(size=3) * sig3)
+            pix.append(pid)
+            kind.append(2)
         if not uv:
-            uv, xyz, pix = [[0.0, 0.0]], [[0.0, 0.0, 0.0]], [0]
-        uv, xyz = np.asarray(uv, np.float64), np.asarray(xyz, np.float64)
-        conf = rng.uniform(0.2, 1.0, size=len(uv))
-        out.corr.append({"uv": uv, "xyz": xyz, "conf": conf, "pix": np.asarray(pix, np.int64)})
+            uv, xyz, pix, kind = [[0.0, 0.0]], [[0.0, 0.0, 0.0]], [0], [2]
+        kind = np.asarray(kind, np.int8)
+        info = rng.uniform(0.3, 0.9) * (-1 if rng.random() < 0.2 else 1)
+        good = (kind < 2).astype(np.float64)
+        conf = np.clip((1 - abs(info)) * rng.uniform(size=len(kind))
+                       + abs(info) * rng.uniform(0.4, 1.0, len(kind)) * (good if info > 0 else 1 - good), 0.01, 1)
+        perm = rng.permutation(len(kind))
+        out.corr.append({"uv": np.asarray(uv, np.float64)[perm], "xyz": np.asarray(xyz, np.float64)[perm],
+                         "conf": conf[perm], "pix": np.asarray(pix, np.int64)[perm], "kind": kind[perm]})
         out.prob_obj[p] = o
         out.prob_level[p] = level
-        out.within_tau[p] = within / len(uv)
+        out.within_tau[p] = within / len(kind)
         out.gt.append((np.array(Rs), np.array(ts)))
     return out
+
+
+def _band_pixels(obj_pix: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The stride-2 pixels within 16 px of the object pixels ``obj_pix`` but not among them (where a network's
+    background mistakes lie)."""
+    if len(obj_pix) == 0:
+        return obj_pix
+    u, v = obj_pix % width, obj_pix // width
+    du, dv = np.meshgrid(np.arange(-16, 17, 2), np.arange(-16, 17, 2))
+    uu, vv = (u[:, None] + du.ravel()).ravel(), (v[:, None] + dv.ravel()).ravel()
+    ok = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
+    return np.setdiff1d(np.unique(vv[ok] * width + uu[ok]), obj_pix)
 
 
 def problem_batches(ps: ProblemSet, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,

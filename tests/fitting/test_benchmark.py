@@ -10,13 +10,14 @@ K = np.array([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])
 
 
 def _box_base() -> ProblemSet:
-    """An asymmetric 120 x 80 x 40 mm box: 500 surface samples, identity as its only symmetry."""
+    """A 120 x 80 x 40 mm box: 500 surface samples; its symmetry: the half turn about z."""
     rng = np.random.default_rng(0)
     half = np.array([60.0, 40.0, 20.0])
     pts = rng.uniform(-1, 1, size=(500, 3)) * half
     face = rng.integers(3, size=500)
     pts[np.arange(500), face] = np.sign(rng.uniform(-1, 1, 500)) * half[face]
-    return ProblemSet("box", K, [pts], [np.eye(4)[None]], np.array([2 * np.linalg.norm(half)]),
+    half_turn = np.diag([-1.0, -1.0, 1.0, 1.0])
+    return ProblemSet("box", K, [pts], [np.stack([np.eye(4), half_turn])], np.array([2 * np.linalg.norm(half)]),
                       np.zeros(0, np.int32), np.zeros(0, "<U10"), [])
 
 
@@ -25,16 +26,35 @@ def problems() -> ProblemSet:
     return generate_problems(_box_base(), 40, seed=3)
 
 
+def _reprojection_errors(ps: ProblemSet, p: int, S: np.ndarray) -> np.ndarray:
+    """Per correspondence of problem p, the smallest error (px) under the GT poses R S, t of its instances."""
+    c = ps.corr[p]
+    errors = []
+    for R, t in zip(*ps.gt[p]):
+        x = (c["xyz"] @ S[:3, :3].T + S[:3, 3]) @ R.T + t
+        uv = x[:, :2] / x[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        errors.append(np.linalg.norm(uv - c["uv"], axis=1))
+    return np.min(errors, axis=0)
+
+
 def test_generator_is_deterministic_and_follows_its_levels(problems):
     again = generate_problems(_box_base(), 40, seed=3)
     assert all(np.array_equal(a["uv"], b["uv"]) for a, b in zip(problems.corr, again.corr))
     assert set(problems.prob_level.tolist()) <= set(LEVELS)
+    half_turn = problems.obj_syms[0][1]
     for p, level in enumerate(problems.prob_level):
         (f_lo, f_hi), (i_lo, i_hi), _ = LEVELS[level]
+        c = problems.corr[p]
         assert i_lo <= len(problems.gt[p][0]) <= i_hi
-        # No symmetry: an inlier pixel has one correct correspondence, an outlier pixel one or two wrong ones.
-        assert problems.within_tau[p] >= (1 - f_hi) / 2 - 0.1, (level, problems.within_tau[p])
-        assert problems.within_tau[p] <= 1 - f_lo + 0.05, (level, problems.within_tau[p])
+        outliers = np.mean(c["kind"] == 2)
+        assert f_lo - 0.02 <= outliers <= f_hi + 0.02, (level, outliers)
+        # The correct ones re-project near their pixel under the GT pose, the symmetric alternatives under the GT
+        # pose composed with the half turn (noise: at most 2 px and 2 mm).
+        assert np.median(_reprojection_errors(problems, p, np.eye(4))[c["kind"] == 0]) < 4
+        if (c["kind"] == 1).any():
+            assert np.median(_reprojection_errors(problems, p, half_turn)[c["kind"] == 1]) < 4
+        assert 0.6 * (1 - outliers) <= problems.within_tau[p] <= 1 - outliers + 0.02, (level, problems.within_tau[p])
+    assert np.mean([(c["kind"] == 1).any() for c in problems.corr]) > 0.9
 
 
 def test_scores_of_exact_empty_and_shifted_answers(problems):
