@@ -1,9 +1,11 @@
 # The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ (separable
 # ASPP and decoder) on an ImageNet-pretrained EfficientNet-Lite0 (output stride 16; the weights come with the
 # `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap: on a slow
-# day it stops before max_steps); one epoch is the whole run (train_samples = max_steps * batch_size). The fitter draws up to 1600 hypotheses per instance (the paper: 400); at this stage of
-# training few correspondences are correct, and scripts/fitter_study.py measured AR 4.2 -> 7.8 on a 20-minute
-# checkpoint for 0.04 -> 0.09 s of fitting per image (README, "The fitter's side").
+# day it stops before max_steps); one epoch is the whole run (train_samples = max_steps * batch_size). The fitter
+# draws the paper's 400 hypotheses per instance and, where the best pose so far explains few correspondences, up to
+# 1200 more (fit_poses' adaptive extra_iterations): at this stage of training few correspondences are correct, and
+# scripts/fitter_study.py measured AR 4.2 -> 7.8 on a 20-minute checkpoint from 400 to 1600 fixed iterations
+# (README, "The fitter's side").
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -38,7 +40,7 @@ model:
   freeze_bn: false
   optimizer: adam
   lr: 0.001
-  fit_max_iterations: 1600
+  fit_max_iterations: 400
   log_images_every_n_steps: 100
   pose_validation: true
   pose_val_images: 8

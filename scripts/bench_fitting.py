@@ -20,6 +20,7 @@ shows. The public set is reported last and is not for tuning.
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 import time
 from pathlib import Path
@@ -140,6 +141,29 @@ def _batched(ests, total, cpu):
     return ests, float("nan"), total, cpu
 
 
+def parse_variant(text: str) -> dict:
+    """``default`` or ``name=value[+name=value...]`` with names of ``fit_poses`` options (values: int, float, None
+    or a string), e.g. ``local_optimization=lsq+extra_iterations=0``."""
+    if text == "default":
+        return {}
+    known = set(inspect.signature(fit_poses).parameters)
+    options = {}
+    for item in text.split("+"):
+        name, sep, value = item.partition("=")
+        if not sep or name not in known:
+            raise ValueError(f"--ours-variants: {item!r} is not name=value with a fit_poses option name "
+                             f"({', '.join(sorted(known))})")
+        for cast in (int, float):
+            try:
+                options[name] = cast(value)
+                break
+            except ValueError:
+                pass
+        else:
+            options[name] = None if value == "None" else value
+    return options
+
+
 def measure(ps: ProblemSet, methods: list[str], variants: list[str], repeat: int) -> list[dict]:
     """Every method on ``ps``, ``repeat`` times interleaved (a slow phase of the machine then hits all alike); the
     fastest run of each counts (results are deterministic, so its accuracy is that of every run): by CPU time, on
@@ -154,11 +178,9 @@ def measure(ps: ProblemSet, methods: list[str], variants: list[str], repeat: int
     if "ours" in methods:
         for dev in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
             for variant in variants:
-                lo, sampler, conf = (variant.split("/") + ["", ""])[:3]
-                kw = {"local_optimization": lo, "sampler": sampler or "uniform",
-                          "confidence": float(conf) if conf else None}
+                kw = parse_variant(variant)
                 run_ours(ps, device=dev, **kw)  # warm-up (allocator, kernels)
-                name = f"ours_{lo}_{kw['sampler']}" + (f"_conf{conf}" if conf else "") + f"_{dev}"
+                name = f"ours_{variant}_{dev}"
                 runs.append((name, lambda dev=dev, kw=kw: _batched(*run_ours(ps, device=dev, **kw))))
     best, metrics = {}, {}
     for _ in range(max(repeat, 1)):
@@ -231,9 +253,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--fresh", type=int, default=100, help="freshly generated problems per seed (0: none)")
     ap.add_argument("--fresh-seeds", default="123", help="comma list of generator seeds, e.g. 1,2,3")
     ap.add_argument("--methods", default="ours,poselib,cv_p3p,cv_usac")
-    ap.add_argument("--ours-variants", default="none,none/uniform/0.99,lsq",
-                    help="comma list of LO[/SAMPLER[/CONFIDENCE]] for ours, e.g. lsq,none,graph,lsq/prosac,"
-                         "none/uniform/0.99 (adaptive termination)")
+    ap.add_argument("--ours-variants", default="default,extra_iterations=0,local_optimization=lsq",
+                    help="comma list of fit_poses settings for ours: 'default' or name=value[+name=value], e.g. "
+                         "extra_iterations=0 (the paper's fixed budget), sampler=prosac+confidence=0.99")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per method, interleaved; the fastest counts")
     args = ap.parse_args(argv)

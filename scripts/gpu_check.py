@@ -61,7 +61,7 @@ def table_row(text: str, name: str) -> list[str] | None:
 
 
 def fitter_figures(text: str) -> list[tuple[str, str]]:
-    ours, poselib = table_row(text, "ours_none_uniform_cuda"), table_row(text, "poselib_400")
+    ours, poselib = table_row(text, "ours_default_cuda"), table_row(text, "poselib_400")
     if not ours or not poselib:
         return [("fitter on CUDA vs PoseLib on 1 CPU thread", "n/a (see fitter.log)")]
     ratio = float(poselib[7]) / float(ours[6])  # PoseLib CPU total s / our wall total s
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     egl = {"PYOPENGL_PLATFORM": "egl"}
     if "fitter" in steps:
         text = run_step("fitter", [py, "scripts/bench_fitting.py", "--methods", "ours,poselib", "--ours-variants",
-                                   "none", "--repeat", "3", "--fresh", "0", "--threads", "1"], out, timeout_s=240)
+                                   "default", "--repeat", "3", "--fresh", "0", "--threads", "1"], out, timeout_s=240)
         rows += fitter_figures(text)
     if "train" in steps:
         variant = ("demo recipe at 640x480 on the GPU=--trainer.accelerator gpu --data.image_width 640 "

@@ -15,7 +15,9 @@ set-up in their published code, arranged for batches:
   per-pixel inliers, or with spatially coherent inlier selection (a batched mean-field stand-in for GC-RANSAC's
   graph cut on the 5D neighbourhood graph ``[u, v, 0.1 x, 0.1 y, 0.1 z]``, radius ``tau_d``); kept only when q
   improves; off by default because the benchmark showed no gain;
-* early stop per problem once q >= ``tau_q`` (checked after every chunk);
+* early stop per problem once q >= ``tau_q`` (checked after every chunk); a problem that used its ``tau_i``
+  iterations goes on, up to ``extra_iterations`` more, while RANSAC's count for the inlier share of its best pose
+  says it may still miss an all-inlier sample (the hard problems get the hypotheses, the easy ones do not pay);
 * final EPnP + LM refinement of the best hypothesis: one LM whose inliers are re-selected before every
   iteration, among the candidates near the start pose; an instance is accepted with at least ``min_inliers``
   inlier pixels;
@@ -179,6 +181,8 @@ def fit_poses(
     tau_q: float = 0.5,
     min_iterations: int = 0,
     confidence: float | None = None,
+    extra_iterations: int = 1200,
+    extra_confidence: float = 0.9,
     tau_t_px2: float = 100.0,
     tau_d: float = 20.0,
     min_inliers: int = 6,
@@ -213,7 +217,8 @@ def fit_poses(
         tau_r_px: inlier-outlier threshold tau_r (px).
         truncation: the effective threshold is ``truncation * tau_r_px`` (6 px by default, as GC-RANSAC's
             truncated threshold in the authors' code); it is the tau of the quality q and the inlier test.
-        max_iterations: tau_i, sampled triplets per instance (degenerate samples count).
+        max_iterations: tau_i, sampled triplets per instance (degenerate samples count) before the adaptive
+            extra iterations below.
         tau_q: early stop once the best hypothesis has q >= tau_q (q over the still unexplained pixels).
         min_iterations: the early stop is not tested before this many iterations.
         confidence: if given (e.g. 0.99), also stop a problem adaptively as RANSAC does, once its iterations reach
@@ -221,6 +226,12 @@ def fit_poses(
             the best pose so far (checked after every chunk). ``None`` (the authors' setting, GC-RANSAC with
             confidence 1): only ``tau_q`` and ``max_iterations`` end the search. 0.99 made no difference on
             ``scripts/bench_fitting.py``: the quality stop already ends the easy problems after the first chunk.
+        extra_iterations: an adaptive budget for hard problems: a problem that reaches ``max_iterations`` goes on
+            by up to this many iterations while its count ``log(1 - extra_confidence) / log(1 - w^3)`` is not met
+            (w as for ``confidence``): a problem whose best pose explains few correspondences keeps sampling. 0:
+            the paper's fixed budget. A batched fitter makes these cheap; it is what closes the gap to PoseLib
+            on the hardest problems (the fixed 400 miss the all-inlier triplet of a few percent of them).
+        extra_confidence: the confidence of that count.
         tau_t_px2: minimum 2D triangle area of a sample (px^2).
         tau_d: radius of the 5D neighbourhood graph ([u, v] px and 0.1 * xyz mm) of the spatial-coherence LO.
         min_inliers: minimum inlier pixels of an accepted instance.
@@ -283,6 +294,9 @@ def fit_poses(
         raise ValueError(f"local_optimization: expected 'none', 'lsq' or 'graph', got {local_optimization!r}")
     if confidence is not None and not 0 < confidence < 1:
         raise ValueError(f"confidence: expected None or a value in (0, 1), got {confidence!r}")
+    if extra_iterations < 0 or not 0 < extra_confidence < 1:
+        raise ValueError(f"extra_iterations/extra_confidence: expected >= 0 and a value in (0, 1), got "
+                         f"{extra_iterations}/{extra_confidence!r}")
     if tau_r_px <= 0 or truncation <= 0:
         raise ValueError(f"tau_r_px/truncation: expected > 0, got {tau_r_px}/{truncation}")
 
@@ -333,6 +347,7 @@ def fit_poses(
         sub = _subset_problems(probs, idx, conf if sampler == "prosac" else None, active_valid)
         state = _search_instance(sub, active_valid[idx], tau=tau, tau_q=tau_q,
                                         min_iterations=min_iterations, confidence=confidence,
+                                        extra_iterations=extra_iterations, extra_confidence=extra_confidence,
                                         tau_t_px2=tau_t_px2,
                                         tau_d=tau_d, max_iterations=max_iterations, sampler=sampler,
                                         prosac_start_fraction=prosac_start_fraction,
@@ -567,7 +582,7 @@ def _coherent_inliers(p: _Problems, valid: torch.Tensor, e2: torch.Tensor, w: to
 
 
 def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: float, min_iterations: int,
-                     confidence: float | None,
+                     confidence: float | None, extra_iterations: int, extra_confidence: float,
                      tau_t_px2: float,
                      tau_d: float, max_iterations: int, sampler: str, prosac_start_fraction: float,
                      prosac_blend_fraction: float, chunk_iterations: int, candidates_per_chunk: int,
@@ -587,9 +602,16 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
     graph_w = spatial_coherence_weight if local_optimization == "graph" else None
     start = 0
     chunk = chunk_iterations
-    while start < max_iterations and running.any():
-        # Chunks double in size: easy problems stop after the first, hard ones pay few batched steps.
-        n = min(chunk, max_iterations - start)
+    adaptive = confidence is not None or extra_iterations > 0
+    while start < max_iterations + extra_iterations and running.any():
+        # Chunks double in size: easy problems stop after the first, hard ones pay few batched steps. The extra
+        # iterations of the adaptive budget start after exactly max_iterations, in chunks that end where the
+        # running problem nearest to its count reaches it (at least chunk_iterations).
+        if start < max_iterations:
+            n = min(chunk, max_iterations - start)
+        else:
+            short = int(math.ceil(float(need_extra[running].min()))) - start
+            n = min(chunk, max(short, chunk_iterations), max_iterations + extra_iterations - start)
         chunk *= 2
         # Random numbers are drawn for every problem, running or not, so a problem's samples do not depend on
         # which other problems stopped early.
@@ -625,7 +647,7 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         rows = torch.arange(len(ridx), device=device)
         Rn, tn = Rc[rows, am], tc[rows, am]
         improved = qmax > q_best[ridx]
-        if confidence is not None:
+        if adaptive:
             e2 = _errors(Rn.unsqueeze(1), tn.unsqueeze(1), sp.u, sp.X, sp.K)[:, 0]
             share = ((e2 < tau * tau) & sv).sum(1).to(dtype) / n_valid[ridx]
             w_best[ridx] = torch.where(improved, share, w_best[ridx])
@@ -642,10 +664,13 @@ def _search_instance(p: _Problems, valid: torch.Tensor, *, tau: float, tau_q: fl
         iters[ridx] += n
         start += n
         done = q_best >= tau_q
+        # RANSAC's iteration count for a sample of three: log(1 - confidence) / log(1 - w^3).
+        log_miss = torch.log((1 - w_best.clamp(0, 1) ** 3).clamp(1e-12, 1 - 1e-12))
         if confidence is not None:
-            # RANSAC's iteration count for a sample of three: log(1 - confidence) / log(1 - w^3).
-            miss = (1 - w_best.clamp(0, 1) ** 3).clamp(1e-12, 1 - 1e-12)
-            done |= start >= math.log(1 - confidence) / torch.log(miss)
+            done |= start >= math.log(1 - confidence) / log_miss
+        need_extra = math.log(1 - extra_confidence) / log_miss
+        if start >= max_iterations:
+            done |= start >= need_extra
         running = running & (~done | (start < min_iterations))
 
     # Final EPnP + LM refinement of the best hypothesis on its inliers.

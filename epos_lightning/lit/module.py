@@ -87,7 +87,9 @@ class EposModule(LightningModule):
         pose_val_images: images per validation epoch (and rank) that get pose validation.
         tau_b: relative fragment threshold of the correspondences (paper: 0.5).
         pose_max_correspondences: cap per (image, object), highest confidence first (None: no cap).
-        fit_max_iterations: tau_i of the fitter (paper: 400).
+        fit_max_iterations: tau_i of the fitter (paper: 400); hard problems get up to ``extra_iterations`` more
+            (a ``fit_poses`` option, 1200 by default; ``fit_options: {extra_iterations: 0}`` for the paper's
+            fixed budget).
         fit_options: other keyword arguments of ``fitting.fit_poses`` (e.g. ``{confidence: 0.99}`` for adaptive
             termination, ``{sampler: prosac}``).
         use_regression: 3D points of the correspondences from the regressed fragment coordinates (the method);

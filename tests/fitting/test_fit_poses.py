@@ -161,13 +161,40 @@ def test_adaptive_termination_follows_the_inlier_share():
     rng = np.random.default_rng(13)
     probs = [make_problem(rng, outlier_frac=0.1, n_alt=1), make_problem(rng, outlier_frac=0.8, n_alt=2)]
     (u, X, c, pix, K), v = _batch(probs, torch.float64, "cpu")
-    plain = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, tau_q=1.0)
-    adaptive = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, tau_q=1.0, confidence=0.99)
+    fixed = {"tau_q": 1.0, "extra_iterations": 0}
+    plain = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, **fixed)
+    adaptive = fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, confidence=0.99, **fixed)
     assert plain.iterations[:, 0].tolist() == [400, 400]
     assert adaptive.iterations[:, 0].tolist() == [64, 400]
     assert adaptive.found[0, 0] and _rot_err_deg(adaptive.R_m2c[0, 0].numpy(), probs[0][4][0][0]) < 1.0
     with pytest.raises(ValueError, match="confidence"):
         fit_poses(u, X, c, pix, K, torch.ones(2, dtype=torch.long), v, confidence=1.0)
+
+
+def test_extra_iterations_go_to_the_problems_with_few_inliers():
+    """After max_iterations a problem goes on while RANSAC's count at ``extra_confidence`` for the inlier share w of
+    its best pose is not met, up to ``extra_iterations`` more: not at 90 % inliers (count ~2), to about the count
+    at w ~ 0.15 (0.7 outlier pixels, one correct alternative of two; count ~700), to the cap at w ~ 0.05."""
+    rng = np.random.default_rng(13)
+    probs = [make_problem(rng, outlier_frac=0.1, n_alt=1), make_problem(rng, outlier_frac=0.7, n_alt=2),
+             make_problem(rng, outlier_frac=0.9, n_alt=2)]
+    (u, X, c, pix, K), v = _batch(probs, torch.float64, "cpu")
+    res = fit_poses(u, X, c, pix, K, torch.ones(3, dtype=torch.long), v, tau_q=1.0, extra_iterations=1200,
+                    extra_confidence=0.9)
+    it = res.iterations[:, 0].tolist()
+    assert it[0] == 400 and it[2] == 1600, it
+    # The count of the middle problem from its final pose (the fitter's threshold: 1.5 x 4 px); the search counts
+    # with the share of its best hypothesis before the refinement, which is a little lower.
+    R, t = res.R_m2c[1, 0], res.t_m2c[1, 0]
+    x = X[1] @ R.T + t
+    e = ((x[:, :2] / x[:, 2:] * torch.tensor([K_VGA[0, 0], K_VGA[1, 1]]) + torch.tensor(K_VGA[:2, 2]) - u[1])
+         .norm(dim=1))
+    w = float(((e < 6.0) & v[1]).sum() / v[1].sum())
+    count = math.log(0.1) / math.log(1 - w ** 3)
+    assert 400 < it[1] < 1600 and count <= it[1] < 1.6 * count, (it[1], count, w)
+    assert res.found[1, 0] and _rot_err_deg(res.R_m2c[1, 0].numpy(), probs[1][4][0][0]) < 2.0
+    with pytest.raises(ValueError, match="extra_iterations"):
+        fit_poses(u, X, c, pix, K, torch.ones(3, dtype=torch.long), v, extra_iterations=-1)
 
 
 def test_deterministic_for_seed():
