@@ -85,7 +85,8 @@ def test_ddp_two_processes_on_cpu(tmp_path):
 
 @pytest.mark.parametrize("name", ["lmo", "tless", "ycbv"])
 def test_paper_configs_build(tmp_path, lmo_dev, name):
-    cli = run_cli(["-c", str(ROOT / "configs" / f"{name}.yaml"), "--data.objects", str(lmo_dev / "models"),
+    cli = run_cli(["-c", str(ROOT / "configs" / "paper.yaml"), "-c", str(ROOT / "configs" / f"{name}.yaml"),
+                   "--data.objects", str(lmo_dev / "models"),
                    "--data.fragment_cache_dir", str(tmp_path), "--data.object_ids", "[1, 5, 8]",
                    "--trainer.logger.init_args.save_dir", str(tmp_path / "logs")], run=False)
     hp = cli.model.hparams
@@ -120,7 +121,7 @@ def test_predict_writes_bop_csv_and_overlays_then_eval(tmp_path):
     ckpt = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
     out = tmp_path / "pred"
     run_cli(["predict", *tiny(tmp_path), "--data.val_source", str(bop), "--ckpt_path", str(ckpt),
-             "--model.fit_max_iterations", "50",
+             "--model.fit.max_iterations", "50",
              "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
              f"--trainer.callbacks.out_dir={out}", "--trainer.callbacks.dataset=procedural"])
     csv = out / "eposlightning_procedural-test.csv"
@@ -152,7 +153,7 @@ def test_predict_on_an_image_folder(tmp_path):
     def args(camera, targets):
         return ["predict", *tiny(tmp_path), "--data.predict_source", str(folder), "--ckpt_path", str(ckpt),
                 "--data.predict_camera", str(camera), "--data.predict_targets", targets,
-                "--model.fit_max_iterations", "30", "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
+                "--model.fit.max_iterations", "30", "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
                 f"--trainer.callbacks.out_dir={out}"]
 
     run_cli(args(bop / "camera.json", "{2: 1, 5: 1}"))
