@@ -40,7 +40,8 @@ model:
   freeze_bn: false
   optimizer: adam
   lr: 0.001
-  fit_max_iterations: 400
+  fit:
+    max_iterations: 400
   log_images_every_n_steps: 100
   pose_validation: true
   pose_val_images: 8

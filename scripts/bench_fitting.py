@@ -1,9 +1,10 @@
 """Benchmark of the batched EPOS fitter against OpenCV and PoseLib on PnP problems with many-to-many
 correspondences (``../shared/bench/README.md`` describes the file format and the peers' figures).
 
-Every method runs in this one process at 4 px and 400 iterations. Several instances per problem are fitted by
-all peers sequentially, removing the whole pixels of each instance's inliers before the next fit (the lesson of
-the bench README); ours does it batched inside :func:`epos_lightning.fitting.fit_poses`. Accuracy uses the
+Every method runs in this one process at 4 px: the peers with 400 iterations, ours with ``FitOptions``' defaults
+(the paper's 400 and the adaptive extra ones; variant ``extra_iterations=0`` for the fixed 400). Several instances
+per problem are fitted by all peers sequentially, removing the whole pixels of each instance's inliers before the
+next fit (the lesson of the bench README); ours does it batched inside :func:`epos_lightning.fitting.fit_poses`. Accuracy uses the
 symmetry-aware MSPD/MSSD with the BOP thresholds, estimates matched greedily by score to the GT instances of
 their problem, recall over all GT instances, all computed by the package's BOP19 code
 (:mod:`epos_lightning.fitting.benchmark`). Each method runs ``--repeat`` times (3), interleaved with the others,
@@ -20,7 +21,7 @@ shows. The public set is reported last and is not for tuning.
 from __future__ import annotations
 
 import argparse
-import inspect
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,7 @@ import numpy as np
 import torch
 
 from epos_lightning.errors import run_command
-from epos_lightning.fitting import fit_poses
+from epos_lightning.fitting import FitOptions, fit_poses
 from epos_lightning.fitting.benchmark import (
     ProblemSet,
     by_level,
@@ -142,16 +143,16 @@ def _batched(ests, total, cpu):
 
 
 def parse_variant(text: str) -> dict:
-    """``default`` or ``name=value[+name=value...]`` with names of ``fit_poses`` options (values: int, float, None
+    """``default`` or ``name=value[+name=value...]`` with field names of ``FitOptions`` (values: int, float, None
     or a string), e.g. ``local_optimization=lsq+extra_iterations=0``."""
     if text == "default":
         return {}
-    known = set(inspect.signature(fit_poses).parameters)
+    known = {f.name for f in dataclasses.fields(FitOptions)}
     options = {}
     for item in text.split("+"):
         name, sep, value = item.partition("=")
         if not sep or name not in known:
-            raise ValueError(f"--ours-variants: {item!r} is not name=value with a fit_poses option name "
+            raise ValueError(f"--ours-variants: {item!r} is not name=value with a FitOptions field name "
                              f"({', '.join(sorted(known))})")
         for cast in (int, float):
             try:
@@ -254,8 +255,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--fresh-seeds", default="123", help="comma list of generator seeds, e.g. 1,2,3")
     ap.add_argument("--methods", default="ours,poselib,cv_p3p,cv_usac")
     ap.add_argument("--ours-variants", default="default,extra_iterations=0,local_optimization=lsq",
-                    help="comma list of fit_poses settings for ours: 'default' or name=value[+name=value], e.g. "
-                         "extra_iterations=0 (the paper's fixed budget), sampler=prosac+confidence=0.99")
+                    help="comma list of FitOptions settings for ours: 'default' or name=value[+name=value], e.g. "
+                         "extra_iterations=0 (the paper's fixed budget), sampler=confidence_ordered+confidence=0.99")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per method, interleaved; the fastest counts")
     args = ap.parse_args(argv)

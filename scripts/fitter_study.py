@@ -26,22 +26,26 @@ from epos_lightning.utils import split_extra_args, write_csv_atomic
 ROOT = Path(__file__).resolve().parents[1]
 TEST_SET = DEMO_TEST_SET
 
+#: The fitter's fixed budget (no adaptive extra iterations).
+FIXED = ["--model.fit.extra_iterations", "0"]
+
 #: Inference settings, each changed alone against the config's (names say what changed).
 VARIANTS: dict[str, list[str]] = {
     "config": [],
-    "400 iterations": ["--model.fit_max_iterations", "400"],
-    "1000 iterations": ["--model.fit_max_iterations", "1000"],
-    "1600 iterations": ["--model.fit_max_iterations", "1600"],
-    "4000 iterations": ["--model.fit_max_iterations", "4000"],
-    "4000 iterations, adaptive 0.99": ["--model.fit_max_iterations", "4000", "--model.fit_options",
-                                       "{confidence: 0.99}"],
+    "400 iterations, fixed": ["--model.fit.max_iterations", "400", *FIXED],
+    "1000 iterations, fixed": ["--model.fit.max_iterations", "1000", *FIXED],
+    "1600 iterations, fixed": ["--model.fit.max_iterations", "1600", *FIXED],
+    "4000 iterations, fixed": ["--model.fit.max_iterations", "4000", *FIXED],
+    "400 + up to 3600 adaptive": ["--model.fit.max_iterations", "400", "--model.fit.extra_iterations", "3600"],
+    "4000 iterations, RANSAC stop 0.99": ["--model.fit.max_iterations", "4000", "--model.fit.confidence", "0.99",
+                                          *FIXED],
     "tau_a 0.05": ["--model.tau_a", "0.05"],
     "tau_a 0.2": ["--model.tau_a", "0.2"],
     "tau_b 0.3": ["--model.tau_b", "0.3"],
     "tau_b 0.7": ["--model.tau_b", "0.7"],
     "cap 1000 correspondences": ["--model.pose_max_correspondences", "1000"],
     "no cap": ["--model.pose_max_correspondences", "null"],
-    "confidence-ordered sampling": ["--model.fit_options", "{sampler: prosac}"],
+    "confidence-ordered sampling": ["--model.fit.sampler", "confidence_ordered"],
 }
 COLUMNS = ["variant", "arguments", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "correct_share_median", "fit_s_per_image"]
 

@@ -18,7 +18,7 @@ def test_ablation_reuses_the_demo_model_and_writes_the_table(tmp_path, monkeypat
     monkeypatch.setattr(sys, "argv", ["ablate_fragments.py"])
     tiny = ["--", "--data.image_width", "64", "--data.image_height", "48", "--trainer.max_steps", "2",
             "--data.train_samples", "4", "--data.batch_size", "2", "--data.val_samples", "2",
-            "--data.num_workers", "0", "--trainer.val_check_interval", "2", "--model.fit_max_iterations", "30",
+            "--data.num_workers", "0", "--trainer.val_check_interval", "2", "--model.fit.max_iterations", "30",
             "--model.pose_val_images", "2", "--data.fragment_cache_dir", str(tmp_path / "cache")]
     assert demo.main(["--out", str(tmp_path / "demo"), *tiny]) == 0
     demo_ckpt = json.loads((tmp_path / "demo" / "demo_state.json").read_text())["train"]["checkpoint"]

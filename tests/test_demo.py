@@ -26,7 +26,7 @@ def test_demo_end_to_end_then_reuse(tmp_path, monkeypatch, capsys, load_script):
     tiny = ["--", "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
             "--trainer.max_steps", "3", "--data.train_samples", "6", "--data.batch_size", "2",
             "--data.val_samples", "2", "--data.num_workers", "0", "--trainer.val_check_interval", "2",
-            "--model.fit_max_iterations", "30", "--model.pose_val_images", "2", "--trainer.log_every_n_steps", "1",
+            "--model.fit.max_iterations", "30", "--model.pose_val_images", "2", "--trainer.log_every_n_steps", "1",
             "--data.fragment_cache_dir", str(tmp_path / "cache")]
     assert demo.main(["--out", str(out), *tiny]) == 0
     printed = capsys.readouterr().out

@@ -17,7 +17,7 @@ SMALL_TEST_SET = dict(num_scenes=1, images_per_scene=2, width=160, height=120, d
 
 def tiny(tmp_path):
     return ["--", "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
-            "--data.batch_size", "2", "--data.num_workers", "0", "--model.fit_max_iterations", "30",
+            "--data.batch_size", "2", "--data.num_workers", "0", "--model.fit.max_iterations", "30",
             "--data.fragment_cache_dir", str(tmp_path / "cache"), "--trainer.log_every_n_steps", "1",
             "--trainer.callbacks", "[]"]
 

@@ -19,7 +19,7 @@ def test_lmo_synth_tiny_run(tmp_path, lmo_dev, monkeypatch, capsys, load_script)
                         "--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
                         "--trainer.max_steps", "2", "--data.train_samples", "4", "--data.batch_size", "2",
                         "--data.num_workers", "0", "--trainer.val_check_interval", "2",
-                        "--model.pose_val_images", "2", "--model.fit_max_iterations", "20",
+                        "--model.pose_val_images", "2", "--model.fit.max_iterations", "20",
                         "--data.fragment_cache_dir", str(tmp_path / "cache")]) == 0
     printed = capsys.readouterr().out
     assert "eggbox (symmetric)" in printed and "glue (symmetric)" in printed and "driller" in printed

@@ -94,7 +94,7 @@ def test_from_meshes_to_poses_of_my_photos(tmp_path, capsys):
     out = tmp_path / "predictions"
     run_cli(["predict", *tiny(tmp_path, objs, photos), "--ckpt_path", str(ckpt),
              "--data.predict_source", str(shots), "--data.predict_camera", str(shots / "camera.json"),
-             "--data.predict_targets", "{1: 1, 2: 1}", "--model.fit_max_iterations", "30",
+             "--data.predict_targets", "{1: 1, 2: 1}", "--model.fit.max_iterations", "30",
              "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
              f"--trainer.callbacks.out_dir={out}"])
     csv = out / "eposlightning_dataset-test.csv"

@@ -79,6 +79,20 @@ def mssd(R_est: torch.Tensor, t_est: torch.Tensor, R_gt: torch.Tensor, t_gt: tor
     Shape:
         - R_est, R_gt: (P, 3, 3); t_est, t_gt: (P, 3); points: (V, 3); sym_R: (S, 3, 3); sym_t: (S, 3)
         - output: (P,)
+
+    Example:
+        A square plate with a half-turn symmetry about z: the estimate turned by 180 degrees has error 0, one
+        shifted by 3 mm has error 3.
+
+        >>> import torch
+        >>> pts = torch.tensor([[-50.0, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]])
+        >>> half = torch.diag(torch.tensor([-1.0, -1, 1]))
+        >>> sym_R, sym_t = torch.stack([torch.eye(3), half]), torch.zeros(2, 3)
+        >>> R_gt, t_gt = torch.eye(3)[None], torch.tensor([[0.0, 0, 500]])
+        >>> mssd(half[None], t_gt, R_gt, t_gt, pts, sym_R, sym_t).tolist()
+        [0.0]
+        >>> mssd(R_gt, t_gt + torch.tensor([3.0, 0, 0]), R_gt, t_gt, pts, sym_R, sym_t).tolist()
+        [3.0]
     """
     n = _check_pairs(R_est, t_est, R_gt, t_gt)
     _check_model(points, sym_R, sym_t)
@@ -124,6 +138,20 @@ def mspd(R_est: torch.Tensor, t_est: torch.Tensor, R_gt: torch.Tensor, t_gt: tor
         - R_est, R_gt: (P, 3, 3); t_est, t_gt: (P, 3); K: (3, 3) or (P, 3, 3); points: (V, 3);
           sym_R: (S, 3, 3); sym_t: (S, 3)
         - output: (P,)
+
+    Example:
+        At 500 mm and f = 500 px, 1 mm sideways is 1 px; the half-turn of a symmetric plate is no error.
+
+        >>> import torch
+        >>> pts = torch.tensor([[-50.0, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]])
+        >>> half = torch.diag(torch.tensor([-1.0, -1, 1]))
+        >>> sym_R, sym_t = torch.stack([torch.eye(3), half]), torch.zeros(2, 3)
+        >>> K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+        >>> R_gt, t_gt = torch.eye(3)[None], torch.tensor([[0.0, 0, 500]])
+        >>> R_est = torch.stack([half, torch.eye(3)])
+        >>> t_est = torch.tensor([[0.0, 0, 500], [2.0, 0, 500]])
+        >>> mspd(R_est, t_est, R_gt.expand(2, 3, 3), t_gt.expand(2, 3), K, pts, sym_R, sym_t).tolist()
+        [0.0, 2.0]
     """
     n = _check_pairs(R_est, t_est, R_gt, t_gt)
     _check_model(points, sym_R, sym_t)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from epos_lightning.eval import ImageRecord, mspd, mssd, score_records
-from epos_lightning.fitting.ransac import fit_poses
+from epos_lightning.fitting.api import fit_poses
 from epos_lightning.geometry.rotations import random_rotation
 
 #: The difficulty levels of the public set (``../shared/bench/README.md``): share of outlier pixels, instances per
@@ -172,7 +172,7 @@ def generate_problems(base: ProblemSet, n: int, seed: int, width: int = 640, hei
                 kind.append(0 if a == 0 else 1)
         n_in = len(uv)
         out_frac = float(rng.uniform(f_lo, f_hi))
-        n_out = int(round(n_in * out_frac / (1 - out_frac)))
+        n_out = round(n_in * out_frac / (1 - out_frac))
         obj_pix = np.array(list(owner), np.int64)[kept]
         band = _band_pixels(obj_pix, width, height)
         for _ in range(n_out):

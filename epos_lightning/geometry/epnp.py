@@ -64,6 +64,15 @@ def solve_epnp(points_2d: torch.Tensor, points_3d: torch.Tensor, K: torch.Tensor
     Shape:
         - points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3), weights: (*, N)
         - output: R_m2c (*, 3, 3), t_m2c (*, 3), valid (*)
+
+    Example:
+        >>> import torch
+        >>> X = torch.rand(20, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 100 - 50
+        >>> K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]], dtype=torch.float64)
+        >>> Xc = X + torch.tensor([10.0, -20, 600])  # identity rotation
+        >>> sol = solve_epnp(Xc[:, :2] / Xc[:, 2:] * 500 + torch.tensor([320.0, 240]), X, K)
+        >>> [round(v, 3) for v in sol.t_m2c.tolist()], bool(torch.allclose(sol.R_m2c, torch.eye(3, dtype=X.dtype)))
+        ([10.0, -20.0, 600.0], True)
     """
     weights = check_correspondences(points_2d, points_3d, K, weights)
     dtype, device = points_3d.dtype, points_3d.device

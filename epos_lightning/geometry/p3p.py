@@ -199,6 +199,17 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     Shape:
         - bearings: (*, 3, 3) one ray per row, points_3d: (*, 3, 3) one point per row
         - output: R_m2c (*, 4, 3, 3), t_m2c (*, 4, 3), valid (*, 4)
+
+    Example:
+        Three points 500 mm in front of the camera, seen at the identity rotation: one of the solutions is it.
+
+        >>> import torch
+        >>> X = torch.tensor([[0.0, 0, 0], [100, 0, 0], [0, 100, 0]], dtype=torch.float64)
+        >>> rays = X + torch.tensor([0.0, 0, 500])
+        >>> sol = solve_p3p(rays / rays.norm(dim=-1, keepdim=True), X)
+        >>> err = (sol.t_m2c - torch.tensor([0.0, 0, 500])).norm(dim=-1)
+        >>> bool((sol.valid & (err < 1e-6)).any())
+        True
     """
     check_shape(bearings, "bearings", "* 3 3")
     check_shape(points_3d, "points_3d", "* 3 3")

@@ -7,13 +7,12 @@ device synchronised, so they mean the same on CPU and GPU.
 
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import dataclass, field
 
 import torch
 
-from epos_lightning.fitting import fit_poses
+from epos_lightning.fitting import FitOptions, fit_poses
 from epos_lightning.inference.correspondences import establish_correspondences, group_problems
 from epos_lightning.model.deeplab import EposNet
 from epos_lightning.utils import check_intrinsics, check_shape
@@ -69,15 +68,14 @@ class PoseEstimator:
         min_correspondences: objects with fewer correspondences get no estimate (authors' code: 6).
         max_correspondences: optional cap per (image, object), highest confidence first.
         use_regression: False uses fragment centres instead of the regressed points (ablation).
-        tau_r_px, max_iterations, tau_q, tau_t_px2, seed: passed to ``fit_poses``.
-        fit_options: any other keyword arguments of ``fit_poses`` (e.g. ``confidence``, ``sampler``).
+        fit: the fitter's settings (:class:`~epos_lightning.fitting.FitOptions`, or a dict of its fields;
+            default: its defaults).
     """
 
     def __init__(self, net: EposNet, fragment_centers: torch.Tensor, fragment_sizes: torch.Tensor, stride: int = 4,
                  tau_a: float = 0.1, tau_b: float = 0.5, min_correspondences: int = 6,
-                 max_correspondences: int | None = None, use_regression: bool = True, tau_r_px: float = 4.0,
-                 max_iterations: int = 400, tau_q: float = 0.5, tau_t_px2: float = 100.0, seed: int = 0,
-                 fit_options: dict | None = None):
+                 max_correspondences: int | None = None, use_regression: bool = True,
+                 fit: FitOptions | dict | None = None):
         self.net = net
         self.fragment_centers = torch.as_tensor(fragment_centers, dtype=torch.float32)
         self.fragment_sizes = torch.as_tensor(fragment_sizes, dtype=torch.float32)
@@ -87,18 +85,10 @@ class PoseEstimator:
         self.stride, self.tau_a, self.tau_b = stride, tau_a, tau_b
         self.min_correspondences, self.max_correspondences = min_correspondences, max_correspondences
         self.use_regression = use_regression
-        self.fit_options = dict(tau_r_px=tau_r_px, max_iterations=max_iterations, tau_q=tau_q, tau_t_px2=tau_t_px2,
-                                seed=seed)
-        extra = dict(fit_options or {})
-        clash = sorted(set(extra) & set(self.fit_options))
-        if clash:
-            raise ValueError(f"fit_options: {clash} have arguments of their own; set them there")
-        known = set(inspect.signature(fit_poses).parameters) - {"points_2d", "points_3d", "confidences",
-                                                                "pixel_ids", "K", "max_instances", "valid"}
-        unknown = sorted(set(extra) - known)
-        if unknown:
-            raise ValueError(f"fit_options: {unknown} are not options of fit_poses (known: {sorted(known)})")
-        self.fit_options.update(extra)
+        try:
+            self.fit = fit if isinstance(fit, FitOptions) else FitOptions().replace(**dict(fit or {}))
+        except TypeError as e:
+            raise ValueError(f"fit: {e}") from None
 
     @torch.no_grad()
     def __call__(self, images: torch.Tensor, K: torch.Tensor,
@@ -151,7 +141,7 @@ class PoseEstimator:
                 res = fit_poses(problems.points_2d, problems.points_3d, problems.confidences, problems.pixel_ids,
                                 K[problems.image].to(problems.points_2d.dtype),
                                 torch.tensor([c for _, _, c in wanted], device=device), problems.valid,
-                                **self.fit_options)
+                                options=self.fit)
             _sync(device)
             t3 = time.perf_counter()
         finally:

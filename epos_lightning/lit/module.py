@@ -25,6 +25,7 @@ from lightning.pytorch.callbacks import Timer
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 
+from epos_lightning.fitting import FitOptions
 from epos_lightning.lit.panels import epos_panels
 from epos_lightning.model import (
     BackboneName,
@@ -87,11 +88,10 @@ class EposModule(LightningModule):
         pose_val_images: images per validation epoch (and rank) that get pose validation.
         tau_b: relative fragment threshold of the correspondences (paper: 0.5).
         pose_max_correspondences: cap per (image, object), highest confidence first (None: no cap).
-        fit_max_iterations: tau_i of the fitter (paper: 400); hard problems get up to ``extra_iterations`` more
-            (a ``fit_poses`` option, 1200 by default; ``fit_options: {extra_iterations: 0}`` for the paper's
-            fixed budget).
-        fit_options: other keyword arguments of ``fitting.fit_poses`` (e.g. ``{confidence: 0.99}`` for adaptive
-            termination, ``{sampler: prosac}``).
+        fit: the fitter's settings (``fitting.FitOptions``; in YAML ``fit: {max_iterations: 1000, ...}``, on the
+            command line ``--model.fit.max_iterations 1000``): tau_i (paper: 400), the adaptive extra iterations
+            for hard problems (``extra_iterations: 0`` for the paper's fixed budget), RANSAC's early stop
+            (``confidence: 0.99``), the sampler, the refinement.
         use_regression: 3D points of the correspondences from the regressed fragment coordinates (the method);
             ``False`` takes the fragment centres instead (the paper's ablation, Tab. 3).
     """
@@ -129,8 +129,7 @@ class EposModule(LightningModule):
         pose_val_images: int = 16,
         tau_b: float = 0.5,
         pose_max_correspondences: int | None = 4000,
-        fit_max_iterations: int = 400,
-        fit_options: dict[str, Any] | None = None,
+        fit: FitOptions | None = None,
         use_regression: bool = True,
     ):
         super().__init__()
@@ -142,6 +141,10 @@ class EposModule(LightningModule):
             raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps!r}")
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps: expected a non-negative integer, got {warmup_steps!r}")
+        try:
+            self.fit_settings = fit if isinstance(fit, FitOptions) else FitOptions().replace(**dict(fit or {}))
+        except TypeError as e:
+            raise ValueError(f"fit: {e}") from None
         self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
         self.net = EposNet(num_objects, num_fragments, backbone=backbone, weights=backbone_weights,
                            freeze_bn=freeze_bn, frozen_stages=frozen_stages, bn_momentum=bn_momentum,
@@ -417,8 +420,7 @@ class EposModule(LightningModule):
         hp = self.hparams
         return PoseEstimator(self.net if net is None else net, self.fragment_centers_mm, self.fragment_sizes_mm,
                              tau_a=hp.tau_a, tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
-                             max_iterations=hp.fit_max_iterations, use_regression=hp.use_regression,
-                             fit_options=hp.get("fit_options"))
+                             use_regression=hp.use_regression, fit=self.fit_settings)
 
     def _log_panels(self, batch, out: EposSparseOutput, metrics: PixelMetrics, stage: str) -> None:
         if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:

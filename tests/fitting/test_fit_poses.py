@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from epos_lightning.fitting import compact_pixel_ids, fit_poses, pose_quality
+from epos_lightning.fitting import FitOptions, compact_pixel_ids, fit_poses, pose_quality
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "geometry"))
 from pnp_helpers import K_VGA, project, random_pose  # noqa: E402
@@ -137,7 +137,7 @@ def test_local_optimisation_variants_recover_the_pose(lo):
         assert np.linalg.norm(res.t_m2c[i, 0].double().numpy() - t) < 10.0
 
 
-@pytest.mark.parametrize("sampler", ["uniform", "prosac"])
+@pytest.mark.parametrize("sampler", ["uniform", "confidence_ordered"])
 def test_two_instances_and_scores(sampler):
     rng = np.random.default_rng(11)
     p = make_problem(rng, n_inst=2, n_pix=250, outlier_frac=0.2)
@@ -207,14 +207,14 @@ def test_deterministic_for_seed():
 
 def test_cache_blocks_do_not_change_results(monkeypatch):
     """Scoring in cache-sized blocks of problems (CPU) gives exactly what one pass over the batch gives."""
-    import epos_lightning.fitting.ransac as ransac
+    from epos_lightning.fitting import kernels
 
     rng = np.random.default_rng(21)
     probs = [make_problem(rng, n_inst=1 + i % 2, n_pix=150, outlier_frac=0.4) for i in range(5)]
     (u, X, c, pix, K), v = _batch(probs, torch.float32, "cpu")
     mi = torch.tensor([1, 2, 1, 2, 1])
     whole = fit_poses(u, X, c, pix, K, mi, v)
-    monkeypatch.setattr(ransac, "_CPU_BLOCK_ELEMENTS", 1)  # every problem its own block
+    monkeypatch.setattr(kernels, "CPU_BLOCK_ELEMENTS", 1)  # every problem its own block
     blocked = fit_poses(u, X, c, pix, K, mi, v)
     for a, b in zip(whole, blocked):
         assert torch.equal(a, b)
@@ -233,14 +233,15 @@ def test_results_are_ordinary_tensors():
 
 def test_valid_first_order_is_a_stable_partition():
     """The uniform sampler draws ranks among the valid correspondences: the order lists them first, in index order."""
-    import epos_lightning.fitting.ransac as ransac
+    from epos_lightning.fitting.kernels import Problems
+    from epos_lightning.fitting.sampling import subset_problems
 
     rng = np.random.default_rng(23)
     (u, X, c, pix, K), v = _batch([make_problem(rng, n_pix=20, n_alt=2)] * 3, torch.float32, "cpu")  # N = 40
     valid = torch.rand(3, 40, generator=torch.Generator().manual_seed(0)) > 0.5
-    p = ransac._Problems(u, X, X, K, torch.empty(0), compact_pixel_ids(pix, v), torch.zeros(3, 4, dtype=torch.long),
+    p = Problems(u, X, X, K, torch.empty(0), compact_pixel_ids(pix, v), torch.zeros(3, 4, dtype=torch.long),
                          torch.zeros(3, 40))
-    order = ransac._subset_problems(p, torch.arange(3), None, valid).order
+    order = subset_problems(p, torch.arange(3), None, valid).order
     for b in range(3):
         assert torch.equal(order[b], torch.cat([valid[b].nonzero()[:, 0], (~valid[b]).nonzero()[:, 0]]))
 
@@ -306,6 +307,33 @@ def test_shape_and_argument_errors():
         fit_poses(u, X, c, pix, K, torch.ones(3, dtype=torch.long))
     with pytest.raises(ValueError, match="sampler"):
         fit_poses(u, X, c, pix, K, mi, sampler="lo-ransac")
+    with pytest.raises(TypeError, match="unknown max_iteration "):
+        fit_poses(u, X, c, pix, K, mi, max_iteration=10)
+
+
+def test_options_object_and_keywords_agree():
+    """A FitOptions, the same settings by keyword, and keywords on top of a FitOptions give one result."""
+    rng = np.random.default_rng(5)
+    (u, X, c, pix, K), v = _batch([make_problem(rng, outlier_frac=0.5)], torch.float64, "cpu")
+    mi = torch.tensor([1])
+    a = fit_poses(u, X, c, pix, K, mi, v, options=FitOptions(max_iterations=128, seed=2))
+    b = fit_poses(u, X, c, pix, K, mi, v, max_iterations=128, seed=2)
+    d = fit_poses(u, X, c, pix, K, mi, v, options=FitOptions(max_iterations=128, seed=7), seed=2)
+    for x, y, z in zip(a, b, d):
+        assert torch.equal(x, y) and torch.equal(x, z)
+    assert FitOptions().replace(seed=2) == FitOptions(seed=2) and FitOptions().tau == 6.0
+
+
+def test_min_inliers_decides_acceptance():
+    """An instance with 12 clean pixels is found with min_inliers 6 and 12, not with 13 (its inliers are 12)."""
+    rng = np.random.default_rng(8)
+    (u, X, c, pix, K), v = _batch([make_problem(rng, n_pix=12, outlier_frac=0.0, n_alt=1, noise_px=0.1)],
+                                  torch.float64, "cpu")
+    for m, expected in ((6, True), (12, True), (13, False)):
+        res = fit_poses(u, X, c, pix, K, torch.tensor([1]), v, min_inliers=m, tau_t_px2=1.0)
+        assert bool(res.found[0, 0]) is expected, m
+        if expected:
+            assert int(res.num_inliers[0, 0]) == 12
 
 
 def _random_and_degenerate(n, seed):

@@ -368,7 +368,7 @@ def test_script_end_to_end_on_a_one_step_checkpoint(tmp_path, monkeypatch, capsy
     monkeypatch.setattr(sys, "argv", ["error_breakdown.py"])
     tiny = ["--data.image_width", "64", "--data.image_height", "48", "--data.num_fragments", "4",
             "--data.batch_size", "2", "--data.num_workers", "0", "--data.fragment_cache_dir", str(tmp_path / "cache"),
-            "--model.fit_max_iterations", "30"]
+            "--model.fit.max_iterations", "30"]
     cli = run_cli(["fit", "-c", str(ROOT / "configs" / "demo.yaml"), *tiny, "--trainer.max_steps", "1",
                    "--data.train_samples", "2", "--trainer.limit_val_batches", "0",
                    "--trainer.logger.init_args.save_dir", str(tmp_path / "logs")])

@@ -60,7 +60,7 @@ def test_pose_validation_logs_bop_recalls(tmp_path):
     module = EposModule(num_objects=dm.num_objects, num_fragments=4, backbone="mobilenet_v3_large",
                         fragment_sizes=dm.fragment_sizes, fragment_centers=dm.fragment_centers,
                         pose_validation=True, pose_val_images=3, log_images_every_n_steps=0,
-                        pose_max_correspondences=300, fit_max_iterations=50)
+                        pose_max_correspondences=300, fit={"max_iterations": 50})
     logger = TensorBoardLogger(tmp_path, name="t", default_hp_metric=False)
     trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=logger, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0)
