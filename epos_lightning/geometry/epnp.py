@@ -123,8 +123,10 @@ def solve_epnp(points_2d: torch.Tensor, points_3d: torch.Tensor, K: torch.Tensor
             f = d.pow(2).sum(-1) - rho
             J = 2 * (d.unsqueeze(-3) * dv).sum(-1).transpose(-1, -2)  # (*, 6, 4)
             H = J.transpose(-1, -2) @ J + 1e-12 * torch.eye(4, dtype=dtype, device=device)
-            step = torch.linalg.solve(H, (J.transpose(-1, -2) @ f.unsqueeze(-1))).squeeze(-1)
-            beta = beta - torch.nan_to_num(step)
+            # A singular system (degenerate or, in single precision, nearly so) keeps its beta: no step.
+            step, info = torch.linalg.solve_ex(H, J.transpose(-1, -2) @ f.unsqueeze(-1))
+            step = torch.where((info == 0).unsqueeze(-1), torch.nan_to_num(step.squeeze(-1)), 0.0)
+            beta = beta - step
         return beta
 
     # N = 1: c = b1 v1, scale by the distances.

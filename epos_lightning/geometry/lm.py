@@ -201,8 +201,10 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
         # Marquardt's scaling (damping proportional to each diagonal entry): rotation and translation entries of
         # H differ by orders of magnitude, so an isotropic damping would stall the translation.
         Hd = H + torch.diag_embed(lam.unsqueeze(-1) * diag + 1e-9 * diag.amax(-1, keepdim=True) + 1e-12)
-        delta = -torch.linalg.solve(Hd, g.unsqueeze(-1)).squeeze(-1)
-        delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
+        # A singular system (possible in single precision) gives no step for that pose instead of an error.
+        delta, info = torch.linalg.solve_ex(Hd, -g.unsqueeze(-1))
+        delta = torch.nan_to_num(delta.squeeze(-1), nan=0.0, posinf=0.0, neginf=0.0)
+        delta = torch.where((info == 0).unsqueeze(-1), delta, 0.0)
         Rn = rodrigues(delta[:, :3]) @ R
         tn = t + delta[:, 3:]
         run, rvn, Pn, izn = _residuals(Rn, tn, p3T, pu, pv, K)

@@ -67,6 +67,20 @@ def test_epnp_degenerate_is_invalid_not_nan():
     assert torch.isfinite(out.R_m2c).all() and torch.isfinite(out.t_m2c).all()
 
 
+def test_epnp_singular_gauss_newton_gives_a_pose_not_an_error():
+    """Four correspondences in single precision whose Gauss-Newton system is singular (found by the fitter's
+    10,000-problem robustness run): a finite rotation, no exception."""
+    u = [[334.0932312011719, 238.60671997070312], [330.93682861328125, 228.02276611328125],
+         [330.6607666015625, 233.20065307617188], [388.038330078125, 220.79232788085938]]
+    X = [[20.532470703125, 15.004242897033691, -7.180733680725098],
+         [24.609500885009766, 38.530418395996094, -16.42196273803711],
+         [4.034112453460693, -0.0703769326210022, -14.310694694519043],
+         [-25.37203598022461, -5.127969264984131, 43.49702072143555]]
+    out = solve_epnp(torch.tensor([u]), torch.tensor([X]), torch.tensor([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])[None])
+    assert torch.isfinite(out.R_m2c).all() and torch.isfinite(out.t_m2c).all()
+    assert torch.allclose(out.R_m2c[0] @ out.R_m2c[0].T, torch.eye(3), atol=1e-4)
+
+
 def test_epnp_shape_errors():
     with pytest.raises(ValueError, match="points_3d"):
         solve_epnp(torch.zeros(2, 5, 2), torch.zeros(2, 6, 3), torch.eye(3).expand(2, 3, 3))
