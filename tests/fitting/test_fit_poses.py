@@ -396,3 +396,43 @@ def test_robustness_few_hundred(dtype):
 def test_robustness_ten_thousand():
     _, recovered = _robustness(10000, seed=16, dtype=torch.float32)
     assert recovered > 0.85, recovered
+
+
+def test_reassignment_refits_each_instance_on_its_own_pixels():
+    """Two found instances, one of them 1.5 mm and 0.3 degrees off: the re-assignment gives every pixel to the pose
+    that explains it and refits each on its own, so the off one lands on its GT (noise-free: within 0.05 mm) and
+    the exact one stays; with min_inliers above the pixel count no refit is accepted and nothing moves."""
+    from epos_lightning.fitting.instances import reassign_and_refit
+    from epos_lightning.fitting.kernels import Problems
+    from epos_lightning.geometry.rotations import rotation_about_axis
+
+    rng = np.random.default_rng(31)
+    u, X, pix, c, poses = make_problem(rng, n_inst=2, n_pix=150, outlier_frac=0.0, n_alt=1, noise_px=0.0)
+    (ut, Xt, _, pixt, K), v = _batch([(u, X, pix, c)], torch.float64, "cpu")
+    p = Problems(u=ut, X=Xt, bearings=None, K=K, order=None, pixels=compact_pixel_ids(pixt, v), subset=None,
+                 rkey=None)
+    R_gt = torch.tensor(np.stack([poses[0][0], poses[1][0]]))[None]
+    t_gt = torch.tensor(np.stack([poses[0][1], poses[1][1]]))[None]
+    off = torch.tensor(rotation_about_axis(np.radians(0.3), np.array([0.0, 1.0, 0.0])))
+    R0, t0 = R_gt.clone(), t_gt.clone()
+    R0[0, 0], t0[0, 0] = off @ R0[0, 0], t0[0, 0] + torch.tensor([1.5, 0.0, 0.0])
+    found = torch.ones(1, 2, dtype=torch.bool)
+
+    R, t = R0.clone(), t0.clone()
+    reassign_and_refit(p, v, R, t, found, tau=6.0, rounds=2, min_inliers=6)
+    assert (t[0, 0] - t_gt[0, 0]).norm() < 0.05 and _rot_err_deg(R[0, 0].numpy(), poses[0][0]) < 0.01
+    assert (t[0, 1] - t_gt[0, 1]).norm() < 1e-6
+    R, t = R0.clone(), t0.clone()
+    reassign_and_refit(p, v, R, t, found, tau=6.0, rounds=2, min_inliers=10**6)
+    assert torch.equal(R, R0) and torch.equal(t, t0)
+
+
+def test_quality_early_stop_ends_after_the_first_chunk():
+    """A clean problem reaches q >= tau_q = 0.5 in the first chunk (64 samples); with tau_q = 1 (unreachable with
+    noise) it uses the whole fixed budget; min_iterations holds the stop back."""
+    rng = np.random.default_rng(17)
+    (u, X, c, pix, K), v = _batch([make_problem(rng, outlier_frac=0.0, n_alt=1, noise_px=0.5)], torch.float64, "cpu")
+    mi = torch.tensor([1])
+    it = {kw: int(fit_poses(u, X, c, pix, K, mi, v, extra_iterations=0, **dict(kw)).iterations[0, 0])
+          for kw in ((("tau_q", 0.5),), (("tau_q", 1.0),), (("tau_q", 0.5), ("min_iterations", 150)))}
+    assert list(it.values()) == [64, 400, 192], it
