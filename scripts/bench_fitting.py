@@ -143,8 +143,8 @@ def _batched(ests, total, cpu):
 
 
 def parse_variant(text: str) -> dict:
-    """``default`` or ``name=value[+name=value...]`` with field names of ``FitOptions`` (values: int, float, None
-    or a string), e.g. ``local_optimization=lsq+extra_iterations=0``."""
+    """``default`` or ``name=value[+name=value...]`` with field names of ``FitOptions`` (values: int, float, None,
+    True/False or a string), e.g. ``local_optimization=lsq+extra_iterations=0``."""
     if text == "default":
         return {}
     known = {f.name for f in dataclasses.fields(FitOptions)}
@@ -154,6 +154,9 @@ def parse_variant(text: str) -> dict:
         if not sep or name not in known:
             raise ValueError(f"--ours-variants: {item!r} is not name=value with a FitOptions field name "
                              f"({', '.join(sorted(known))})")
+        if value in ("True", "False"):
+            options[name] = value == "True"
+            continue
         for cast in (int, float):
             try:
                 options[name] = cast(value)

@@ -15,9 +15,11 @@ set-up in their published code, arranged for batches:
 * optional local optimisation of the best-so-far hypothesis after each chunk (:mod:`.refine`): least squares (LM)
   on its per-pixel inliers, or with spatially coherent inlier selection (:mod:`.graph_lo`); kept only when q
   improves; off by default because the benchmark showed no gain;
-* early stop per problem once q >= ``tau_q`` (checked after every chunk); a problem that used its ``tau_i``
-  iterations goes on, up to ``extra_iterations`` more, while RANSAC's count for the inlier share of its best pose
-  says it may still miss an all-inlier sample (the hard problems get the hypotheses, the easy ones do not pay);
+* early stop per problem once q >= ``tau_q`` (checked after every chunk; ``tau_q / k`` while k instances of the
+  problem are still to be found, as one pose explains only its own instance's pixels); a problem that used its
+  ``tau_i`` iterations goes on, up to ``extra_iterations`` more, while RANSAC's count for the inlier share of its
+  best pose says it may still miss an all-inlier sample (the hard problems get the hypotheses, the easy ones do not
+  pay);
 * final EPnP + LM refinement of the best hypothesis: one LM whose inliers are re-selected before every
   iteration, among the candidates near the start pose; an instance is accepted with at least ``min_inliers``
   inlier pixels;
@@ -190,7 +192,7 @@ def fit_poses(
             break
         idx = todo.nonzero().squeeze(1)
         sub = subset_problems(probs, idx, conf if opts.sampler == "confidence_ordered" else None, active_valid)
-        state = search_instance(sub, active_valid[idx], opts, gen)
+        state = search_instance(sub, active_valid[idx], opts, gen, instances_left=max_inst[idx] - k)
         e2 = squared_errors(state.R.unsqueeze(1), state.t.unsqueeze(1), sub.u, sub.X, sub.K)
         w = inlier_weights(e2, sub.pixels, active_valid[idx], tau)[:, 0]
         npx = count_inlier_pixels(w.unsqueeze(1), sub.pixels)[:, 0]
@@ -211,7 +213,7 @@ def fit_poses(
     if opts.reassign and I > 1:
         tau_refit = tau if opts.refine_tau_px is None else opts.refine_tau_px
         reassign_and_refit(probs, ok, R_out, t_out, found, tau=tau_refit, rounds=opts.reassign_rounds,
-                           min_inliers=opts.min_inliers)
+                           min_inliers=opts.min_inliers, rtol=opts.refine_rtol)
 
     # Final scores and inlier counts over all pixels of the problem.
     e2 = squared_errors(R_out, t_out, u, X, Ks)

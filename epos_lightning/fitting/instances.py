@@ -33,8 +33,13 @@ class SearchState(NamedTuple):
     iterations: torch.Tensor
 
 
-def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: torch.Generator) -> SearchState:
-    """The best pose of one instance per problem, refined (see :func:`~epos_lightning.fitting.fit_poses`)."""
+def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: torch.Generator,
+                    instances_left: torch.Tensor | None = None) -> SearchState:
+    """The best pose of one instance per problem, refined (see :func:`~epos_lightning.fitting.fit_poses`).
+
+    ``instances_left`` (B,): how many instances each problem still has to find, this one included (default 1);
+    it divides ``tau_q`` and multiplies the all-inlier probability of the counts when ``opts.split_by_instances``.
+    """
     tau = opts.tau
     B = valid.shape[0]
     device, dtype = p.u.device, p.u.dtype
@@ -45,6 +50,10 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: tor
     running = torch.ones(B, dtype=torch.bool, device=device)
     w_best = torch.zeros(B, dtype=dtype, device=device)  # inlier share of the best pose (adaptive termination)
     n_valid = valid.sum(1).clamp_min(1).to(dtype)
+    k = torch.ones(B, dtype=dtype, device=device)
+    if opts.split_by_instances and instances_left is not None:
+        k = instances_left.to(device=device, dtype=dtype).clamp_min(1)
+    tau_q = opts.tau_q / k
     graph_w = opts.spatial_coherence_weight if opts.local_optimization == "graph" else None
     start = 0
     chunk = opts.chunk_iterations
@@ -107,14 +116,15 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: tor
             lp = index_problems(sp, li)
             Rl, tl, ql = refine(lp, sv[li], Rr[li], tr[li], qr[li], tau, opts.lo_iterations, False, graph_w,
                                 opts.tau_d, 1.0 + 1e-9, min_inliers=opts.min_inliers,
-                                max_points=opts.lo_max_points)
+                                max_points=opts.lo_max_points, rtol=opts.refine_rtol)
             Rr[li], tr[li], qr[li] = Rl, tl, ql
         R_best[ridx], t_best[ridx], q_best[ridx] = Rr, tr, qr
         iters[ridx] += n
         start += n
-        done = q_best >= opts.tau_q
-        # RANSAC's iteration count for a sample of three: log(1 - confidence) / log(1 - w^3).
-        log_miss = torch.log((1 - w_best.clamp(0, 1) ** 3).clamp(1e-12, 1 - 1e-12))
+        done = q_best >= tau_q
+        # RANSAC's iteration count for a sample of three: log(1 - confidence) / log(1 - w^3), here with the
+        # probability k w^3 that a sample is all-inlier for one of the k instances left.
+        log_miss = torch.log((1 - k * w_best.clamp(0, 1) ** 3).clamp(1e-12, 1 - 1e-12))
         if opts.confidence is not None:
             done |= start >= math.log(1 - opts.confidence) / log_miss
         need_extra = math.log(1 - opts.extra_confidence) / log_miss
@@ -129,13 +139,14 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: tor
         hp = index_problems(p, hi)
         Rf, tf, qf = refine(hp, valid[hi], R_best[hi], t_best[hi], q_best[hi], tau, opts.refine_iterations,
                             True, graph_w, opts.tau_d, 0.9, min_inliers=opts.min_inliers, max_points=opts.refine_max_points,
-                            tau_select=opts.refine_tau_px)
+                            tau_select=opts.refine_tau_px, rtol=opts.refine_rtol)
         R_best[hi], t_best[hi], q_best[hi] = Rf, tf, qf
     return SearchState(R=R_best, t=t_best, q=q_best, iterations=iters)
 
 
 def reassign_and_refit(p: Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, found: torch.Tensor,
-                       tau: float, rounds: int, min_inliers: int, iterations: int = 3) -> None:
+                       tau: float, rounds: int, min_inliers: int, iterations: int = 3,
+                       rtol: float | None = None) -> None:
     """PEARL-like step: every pixel goes to the found instance that explains it best; each instance is refit by
     LM on its own pixels. Modifies R and t in place."""
     multi = found.sum(1) >= 2
@@ -158,7 +169,7 @@ def reassign_and_refit(p: Problems, valid: torch.Tensor, R: torch.Tensor, t: tor
         mine = torch.gather(owner, 1, pixels.index).unsqueeze(1) == torch.arange(I, device=u.device).view(1, I, 1)
         best_c = torch.gather(best_pix, 2, pixels.index.unsqueeze(1).expand_as(e2))
         w = ((e2 <= best_c) & (e2 < tau * tau) & mine).to(e2.dtype)[pi, ii]  # (found, N)
-        Rn, tn = lm_on_inliers(Rs[pi, ii], ts[pi, ii], uf, Xf, Kf, w, iterations)
+        Rn, tn = lm_on_inliers(Rs[pi, ii], ts[pi, ii], uf, Xf, Kf, w, iterations, rtol)
         fine = (w.sum(-1) >= min_inliers) & torch.isfinite(Rn).all(-1).all(-1) & torch.isfinite(tn).all(-1)
         Rs[pi, ii] = torch.where(fine[:, None, None], Rn, Rs[pi, ii])
         ts[pi, ii] = torch.where(fine[:, None], tn, ts[pi, ii])

@@ -21,6 +21,12 @@ class FitOptions:
         max_iterations: tau_i, sampled triplets per instance (degenerate samples count) before the adaptive
             extra iterations below.
         tau_q: early stop once the best hypothesis has q >= tau_q (q over the still unexplained pixels).
+        split_by_instances: with k of a problem's instances still to find, the search for the next one stops at
+            q >= tau_q / k, and the counts of ``confidence`` and ``extra_iterations`` are those of a sample that is
+            all-inlier for any of the k (probability k w^3), the instances taken as equally large: one pose can
+            explain only its own instance's share of the pixels and correspondences, so the paper's tau_q (one
+            instance) is never reached while others remain and every such search would run its whole budget.
+            False: tau_q and w^3 as for a single instance.
         min_iterations: the early stops are not tested before this many iterations.
         confidence: if given (e.g. 0.99), also stop a problem as RANSAC does, once its iterations reach
             ``log(1 - confidence) / log(1 - w^3)``, w the share of valid correspondences within the threshold of
@@ -57,6 +63,9 @@ class FitOptions:
         refine_iterations: LM iterations of the final refinement, the inliers re-selected before each (among the
             correspondences within twice the threshold of the start pose); each pose stops on its own once
             neither its inliers nor its cost change.
+        refine_rtol: relative cost decrease below which the LM of the final refinement, the re-assignment and the
+            local optimisation ends (1e-5: far below what the noise of a few hundred correspondences lets one
+            resolve; the LM's own default, convergence to float precision, spends iterations on no visible change).
         refine_tau_px: inlier threshold of the final refinement (default: the effective threshold).
         refine_max_points: at most this many of its candidates (fixed random choice) enter the final refinement.
         reassign: PEARL-like re-assignment of pixels to instances and refit when several were found.
@@ -70,6 +79,7 @@ class FitOptions:
     truncation: float = 1.5
     max_iterations: int = 400
     tau_q: float = 0.5
+    split_by_instances: bool = True
     min_iterations: int = 0
     confidence: float | None = None
     extra_iterations: int = 1200
@@ -88,6 +98,7 @@ class FitOptions:
     lo_max_points: int = 256
     spatial_coherence_weight: float = 0.1
     refine_iterations: int = 20
+    refine_rtol: float = 1e-5
     refine_tau_px: float | None = None
     refine_max_points: int | None = None
     reassign: bool = True
@@ -111,6 +122,8 @@ class FitOptions:
                              f"{self.extra_iterations}/{self.extra_confidence!r}")
         if self.tau_r_px <= 0 or self.truncation <= 0:
             raise ValueError(f"tau_r_px/truncation: expected > 0, got {self.tau_r_px}/{self.truncation}")
+        if not 0 <= self.refine_rtol < 1:
+            raise ValueError(f"refine_rtol: expected a value in [0, 1), got {self.refine_rtol!r}")
         if self.min_inliers < 1:
             raise ValueError(f"min_inliers: expected >= 1, got {self.min_inliers}")
         if self.p3p_dtype not in (None, "float32", "float64"):

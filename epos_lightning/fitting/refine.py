@@ -25,24 +25,27 @@ from epos_lightning.geometry.lm import refine_pose_lm
 
 
 def lm_on_inliers(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.Tensor, K: torch.Tensor,
-                  w: torch.Tensor, iterations: int):
-    """LM on the correspondences with w > 0 only (see :func:`gather_inliers`).
+                  w: torch.Tensor, iterations: int, rtol: float | None = None):
+    """LM on the correspondences with w > 0 only (see :func:`gather_inliers`); ``rtol`` as in
+    :func:`~epos_lightning.geometry.lm.refine_pose_lm`.
 
     Shape: R (B, 3, 3), t (B, 3), u (B, N, 2), X (B, N, 3), K (B, 3, 3), w (B, N)
     """
     ug, Xg, wg = gather_inliers(u, X, w)
-    lm = refine_pose_lm(R, t, ug, Xg, K, weights=wg, iterations=iterations)
+    lm = refine_pose_lm(R, t, ug, Xg, K, weights=wg, iterations=iterations, rtol=rtol)
     return lm.R_m2c, lm.t_m2c
 
 
 def refine(p: Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, tau: float,
            iterations: int, use_epnp: bool, graph_weight: float | None, tau_d: float, accept_ratio: float, *,
-           min_inliers: int, max_points: int | None = None, tau_select: float | None = None, reach: float = 2.0):
+           min_inliers: int, max_points: int | None = None, tau_select: float | None = None, reach: float = 2.0,
+           rtol: float | None = None):
     """LM from (R, t) (B poses) with the inliers re-selected before every iteration; keeps a result only if
     q >= accept_ratio * q.
 
     The inliers are re-selected among the candidates within ``reach`` times the threshold of the start pose
-    (gathered once), so that an iteration costs in their number instead of the padded N.
+    (gathered once), so that an iteration costs in their number instead of the padded N. ``rtol``: the LM's
+    convergence tolerance (:func:`~epos_lightning.geometry.lm.refine_pose_lm`).
     """
     tau_s = tau if tau_select is None else tau_select
     e2 = squared_errors(R.unsqueeze(1), t.unsqueeze(1), p.u, p.X, p.K)
@@ -74,7 +77,7 @@ def refine(p: Problems, valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, q
                                    graph_weight)
         return wc * (wc.sum(1, keepdim=True) >= min_inliers)
 
-    lm = refine_pose_lm(R0, t0, cand.u, cand.X, p.K, iterations=iterations, reselect=select)
+    lm = refine_pose_lm(R0, t0, cand.u, cand.X, p.K, iterations=iterations, reselect=select, rtol=rtol)
     fine = torch.isfinite(lm.R_m2c).all(-1).all(-1) & torch.isfinite(lm.t_m2c).all(-1)
     Rc = torch.where(fine[:, None, None], lm.R_m2c, R0)
     tc = torch.where(fine[:, None], lm.t_m2c, t0)

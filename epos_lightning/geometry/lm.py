@@ -109,11 +109,12 @@ def reprojection_errors(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: tor
 def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Tensor, points_3d: torch.Tensor,
                    K: torch.Tensor, weights: torch.Tensor | None = None, iterations: int = 10,
                    huber_px: float | None = None, damping: float = 1e-3,
-                   reselect: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> RefinedPose:
+                   reselect: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+                   rtol: float | None = None) -> RefinedPose:
     """Minimise ``sum_i w_i rho(|proj(R x_i + t) - u_i|)`` per pose by Levenberg-Marquardt.
 
-    A pose has converged once an accepted step lowers its cost by less than a relative ``8 eps`` (1e-9 at least) or
-    two steps in a row fail (and, with ``reselect``, its weights no longer change). Whenever at most half of the
+    A pose has converged once an accepted step lowers its cost by less than a relative ``rtol`` or two steps in a
+    row fail (and, with ``reselect``, its weights no longer change). Whenever at most half of the
     batch is still moving, the converged poses leave it, so that a few slow poses do not keep the whole batch
     iterating; the loop ends when none moves.
 
@@ -129,6 +130,8 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
             poses (+inf behind the camera) of the poses ``rows`` (b,) (indices into the flattened batch) to their
             new weights, before the first iteration and after every one: the correspondences refined follow the
             pose (inlier re-selection). ``weights`` is then unused.
+        rtol: relative cost decrease below which a step ends a pose's iterations (default ``8 eps`` of the dtype,
+            1e-9 at least: convergence to the working precision).
 
     Shape:
         - R_m2c: (*, 3, 3), t_m2c: (*, 3), points_2d: (*, N, 2), points_3d: (*, N, 3), K: (*, 3, 3),
@@ -151,7 +154,7 @@ def refine_pose_lm(R_m2c: torch.Tensor, t_m2c: torch.Tensor, points_2d: torch.Te
     # Component-major layout: points (B, 3, N), pixels u and v (B, N), so each coordinate is a contiguous row.
     p3T, pu, pv = _component_major(flat(torch.nan_to_num(points_2d), N, 2), flat(torch.nan_to_num(points_3d), N, 3))
     B = R.shape[0]
-    rtol = max(1e-9, 8 * torch.finfo(dtype).eps)
+    rtol = max(1e-9, 8 * torch.finfo(dtype).eps) if rtol is None else float(rtol)
     R_out, t_out = R.clone(), t.clone()
     rows = torch.arange(B, device=device)  # the poses still iterating, as indices into the flattened batch
 

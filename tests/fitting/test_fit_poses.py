@@ -436,3 +436,54 @@ def test_quality_early_stop_ends_after_the_first_chunk():
     it = {kw: int(fit_poses(u, X, c, pix, K, mi, v, extra_iterations=0, **dict(kw)).iterations[0, 0])
           for kw in ((("tau_q", 0.5),), (("tau_q", 1.0),), (("tau_q", 0.5), ("min_iterations", 150)))}
     assert list(it.values()) == [64, 400, 192], it
+
+
+def test_split_by_instances_stops_each_search_at_its_share():
+    """Two clean instances of equal size: one pose explains about half of the pixels (q ~ 0.45 < tau_q = 0.5), so
+    with the paper's rule the first search runs its whole budget; with ``split_by_instances`` it stops at
+    q >= tau_q / 2 after the first chunk (64 samples). The second search, with one instance left, stops in its first
+    chunk either way. Both find both instances."""
+    rng = np.random.default_rng(19)
+    p = make_problem(rng, n_inst=2, n_pix=200, outlier_frac=0.0, n_alt=1, noise_px=0.5)
+    (u, X, c, pix, K), v = _batch([p], torch.float64, "cpu")
+    runs = {split: fit_poses(u, X, c, pix, K, torch.tensor([2]), v, extra_iterations=0, split_by_instances=split)
+            for split in (False, True)}
+    assert runs[False].iterations[0].tolist() == [400, 64]
+    assert runs[True].iterations[0].tolist() == [64, 64]
+    for res in runs.values():
+        assert res.found[0].all()
+        for R, t in p[4]:
+            assert min(np.linalg.norm(res.t_m2c[0, k].numpy() - t) for k in range(2)) < 5.0
+
+
+def test_split_by_instances_counts_any_instance_left():
+    """With k instances left, the extra iterations follow the count of a sample all-inlier for any of them,
+    log(1 - c) / log(1 - k w^3): a 3-instance problem (w ~ 0.15: count ~700 for one instance, ~230 for any of
+    three) stops its first search earlier with the
+    split than without, and every instance is still found near its ground truth."""
+    rng = np.random.default_rng(23)
+    p = make_problem(rng, n_inst=3, n_pix=200, outlier_frac=0.1, n_alt=2, noise_px=0.5)
+    (u, X, c, pix, K), v = _batch([p], torch.float64, "cpu")
+    runs = {split: fit_poses(u, X, c, pix, K, torch.tensor([3]), v, tau_q=1.0, split_by_instances=split)
+            for split in (False, True)}
+    assert runs[True].iterations[0, 0] < runs[False].iterations[0, 0], {s: r.iterations for s, r in runs.items()}
+    res = runs[True]
+    assert res.found[0].all()
+    for R, t in p[4]:
+        assert min(np.linalg.norm(res.t_m2c[0, k].numpy() - t) for k in range(3)) < 10.0
+
+
+def test_refine_rtol_ends_the_lm_without_moving_the_pose():
+    """The final LM's tolerance: 1e-5 (default) and the LM's own float precision give the same pose to far below a
+    pixel on a noisy problem (the refinement ends where further steps change nothing visible)."""
+    rng = np.random.default_rng(29)
+    (u, X, c, pix, K), v = _batch([make_problem(rng, outlier_frac=0.4, n_alt=2, noise_px=1.0)], torch.float32, "cpu")
+    mi = torch.tensor([1])
+    loose = fit_poses(u, X, c, pix, K, mi, v)
+    tight = fit_poses(u, X, c, pix, K, mi, v, refine_rtol=0.0)
+    Xs = X[0, :50].double()
+    proj = [(x := Xs @ r.R_m2c[0, 0].double().T + r.t_m2c[0, 0].double())[:, :2] / x[:, 2:] * 572.4
+            for r in (loose, tight)]
+    assert float((proj[0] - proj[1]).norm(dim=1).max()) < 0.05
+    with pytest.raises(ValueError, match="refine_rtol"):
+        FitOptions(refine_rtol=1.0)
