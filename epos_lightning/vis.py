@@ -37,6 +37,18 @@ def draw_pose_overlay(image: torch.Tensor, K: np.ndarray, renderer: Renderer, es
     return out
 
 
+def batch_pose_overlay(renderer: Renderer, batch: dict[str, torch.Tensor], estimates, b: int) -> torch.Tensor:
+    """(3, H, W) image ``b`` of a batch (the DataModules' batch dict) with the contours of its GT (green) and
+    estimated (red) poses; ``estimates``: the ``inference.PoseEstimates`` of the batch."""
+    valid = batch["gt_valid"][b].cpu()
+    gts = [Instance(int(k), R.double().numpy(), t.double().numpy()) for k, R, t in
+           zip(batch["gt_obj"][b][valid].tolist(), batch["gt_R"][b][valid].cpu(), batch["gt_t"][b][valid].cpu())]
+    sel = (estimates.image == b).nonzero().flatten().tolist()
+    ests = [Instance(int(estimates.obj[e]), estimates.R_m2c[e].double().numpy(), estimates.t_m2c[e].double().numpy())
+            for e in sel]
+    return draw_pose_overlay(batch["image"][b], batch["K"][b].double().cpu().numpy(), renderer, ests, gts)
+
+
 def overlay_grid(panels: list[torch.Tensor], columns: int = 4) -> np.ndarray:
     """Tile (3, H, W) panels into one (rows*H, columns*W, 3) uint8 image."""
     if not panels:

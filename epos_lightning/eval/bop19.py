@@ -216,6 +216,31 @@ class Bop19Evaluator:
                            est_obj_ids=kept_obj, est_scores=est_s[keep], est_index=keep, errors=errors,
                            num_estimates=num_e)
 
+    def batch_records(self, batch: Mapping, estimates, targets: Sequence[Sequence[tuple[int, int]]]
+                      ) -> list[ImageRecord]:
+        """The records of the first ``len(targets)`` images of a batch of the DataModules.
+
+        Args:
+            batch: the batch dict (GT poses, visibilities, K at input resolution, ``depth_mm`` when VSD is computed);
+                its object indices are those of this evaluator's models.
+            estimates: ``inference.PoseEstimates`` of those images (image indices into the batch).
+            targets: per image, (object index, instance count), as ``inference.batch_targets`` gives them.
+        """
+        obj_ids = [m.obj_id for m in self.models]
+        records = []
+        for b in range(len(targets)):
+            valid = batch["gt_valid"][b].cpu()
+            sel = (estimates.image == b).nonzero().flatten()
+            records.append(self.image_record(
+                int(batch["scene_id"][b]), int(batch["im_id"][b]),
+                {obj_ids[k]: c for k, c in targets[b]}, [obj_ids[k] for k in batch["gt_obj"][b][valid].tolist()],
+                batch["gt_R"][b][valid].double().cpu(), batch["gt_t"][b][valid].double().cpu(),
+                batch["gt_visib"][b][valid].double().cpu(), [obj_ids[k] for k in estimates.obj[sel].tolist()],
+                estimates.score[sel].double(), estimates.R_m2c[sel].double(), estimates.t_m2c[sel].double(),
+                batch["K"][b].double().cpu().numpy(),
+                depth_mm=batch["depth_mm"][b].cpu().numpy() if "vsd" in self.error_types else None))
+        return records
+
     def _tensor(self, a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a, dtype=self.dtype, device=self.device)
 

@@ -6,7 +6,7 @@ from epos_lightning.inference.correspondences import (
     establish_correspondences,
     group_problems,
 )
-from epos_lightning.inference.estimator import PoseEstimates, PoseEstimator, StageTimes
+from epos_lightning.inference.estimator import PoseEstimates, PoseEstimator, StageTimes, batch_targets
 
 __all__ = ["Correspondences", "FittingProblems", "PoseEstimates", "PoseEstimator", "StageTimes",
-           "establish_correspondences", "group_problems"]
+           "batch_targets", "establish_correspondences", "group_problems"]

@@ -29,7 +29,7 @@ import torch
 
 from epos_lightning.eval import Bop19Scores, score_records, valid_gt_mask
 from epos_lightning.eval.bop19 import Bop19Evaluator
-from epos_lightning.inference import establish_correspondences
+from epos_lightning.inference import PoseEstimator, batch_targets, establish_correspondences
 from epos_lightning.inference.diagnostics import (
     FixedOutputNet,
     PixelCounts,
@@ -39,6 +39,7 @@ from epos_lightning.inference.diagnostics import (
     pixel_counts,
 )
 from epos_lightning.inference.oracle import OracleNet
+from epos_lightning.vis import batch_pose_overlay
 
 #: Correct-correspondence counts a target instance is checked against: the estimator's minimum, and more.
 MIN_CORRECT = (6, 20)
@@ -100,7 +101,7 @@ class Breakdown:
                                          self.stride)
         check = check_correspondences(corr, instances, batch["gt_obj"], batch["gt_R"], batch["gt_t"], K,
                                       self.symmetries, self.tau_r_px)
-        targets = module.batch_targets(batch)
+        targets = batch_targets(batch)
         for b, tlist in enumerate(targets):
             slots = batch["gt_valid"][b].nonzero().flatten().cpu()
             gt_obj = batch["gt_obj"][b].cpu()[slots]
@@ -110,16 +111,16 @@ class Breakdown:
             for k, _ in tlist:
                 total = int(check.per_object_total[b, k])
                 self.target_share.append((k, int(check.per_object_correct[b, k]) / total if total else 0.0))
-        est = module.pose_estimator(FixedOutputNet(outs.infer, hp.tau_a))(images, K, targets)
+        est = PoseEstimator.for_module(module, FixedOutputNet(outs.infer, hp.tau_a))(images, K, targets)
         self.seconds["correspondences"] += est.times.correspondences
         self.seconds["fitting"] += est.times.fitting
         cpu = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        self.records += module.pose_records(self.evaluator, cpu, est, targets)
+        self.records += self.evaluator.batch_records(cpu, est, targets)
         if self.oracle:
-            oracle = module.pose_estimator(OracleNet(self.m, self.n).set_batch(batch))(images, K, targets)
-            self.oracle_records += module.pose_records(self.evaluator, cpu, oracle, targets)
+            oracle = PoseEstimator.for_module(module, OracleNet(self.m, self.n).set_batch(batch))(images, K, targets)
+            self.oracle_records += self.evaluator.batch_records(cpu, oracle, targets)
         if self.overlays:
-            self.panels += [module.pose_overlay(self.evaluator.renderer, cpu, est, b) for b in range(len(targets))]
+            self.panels += [batch_pose_overlay(self.evaluator.renderer, cpu, est, b) for b in range(len(targets))]
         self.images += len(targets)
 
     def scores(self, notes: list[str]) -> tuple[Bop19Scores, Bop19Scores | None]:

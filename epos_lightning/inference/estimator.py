@@ -53,6 +53,12 @@ class PoseEstimates:
     iterations: torch.Tensor | None = None
 
 
+def batch_targets(batch: dict[str, torch.Tensor]) -> list[list[tuple[int, int]]]:
+    """Localisation targets of a batch of the DataModules: per image, (object index, instance count) from its
+    ``target_counts`` (BOP19: GT instances with visib_fract >= 0.1; for image folders: the user's list)."""
+    return [[(k, int(c)) for k, c in enumerate(counts.tolist()) if c > 0] for counts in batch["target_counts"]]
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -89,6 +95,16 @@ class PoseEstimator:
             self.fit = fit if isinstance(fit, FitOptions) else FitOptions().replace(**dict(fit or {}))
         except TypeError as e:
             raise ValueError(f"fit: {e}") from None
+
+    @classmethod
+    def for_module(cls, module, net: torch.nn.Module | None = None) -> PoseEstimator:
+        """The estimator of a trained ``lit.EposModule``: its network, fragments and inference settings (``tau_a``,
+        ``tau_b``, ``pose_max_correspondences``, ``use_regression``, ``fit``). ``net`` replaces the network (e.g.
+        ``inference.oracle.OracleNet``: the same fitting on GT-derived outputs)."""
+        hp = module.hparams
+        return cls(module.net if net is None else net, module.fragment_centers_mm, module.fragment_sizes_mm,
+                   tau_a=hp.tau_a, tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
+                   use_regression=hp.use_regression, fit=module.fit_settings)
 
     @torch.no_grad()
     def __call__(self, images: torch.Tensor, K: torch.Tensor,

@@ -112,7 +112,7 @@ class BopResultsWriter(BasePredictionWriter):
         self._renderer = None
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
-        from epos_lightning.lit.module import EposModule
+        from epos_lightning.vis import batch_pose_overlay
 
         dm = trainer.datamodule
         obj_ids = dm.obj_ids
@@ -135,7 +135,7 @@ class BopResultsWriter(BasePredictionWriter):
                 from epos_lightning.render.renderer import Renderer
 
                 self._renderer = Renderer([m.mesh for m in dm.models])
-            self.panels.append(EposModule.pose_overlay(self._renderer, batch, prediction, b))
+            self.panels.append(batch_pose_overlay(self._renderer, batch, prediction, b))
 
     def on_predict_end(self, trainer, pl_module) -> None:
         from epos_lightning.bop.io import write_image

@@ -2,8 +2,11 @@
 
 It wraps :class:`~epos_lightning.model.EposNet` and :func:`~epos_lightning.model.epos_loss`: one shared step for
 training and validation logs the three loss terms, the total, the learning rate and pixel metrics (object IoU,
-fragment accuracy, coordinate error in mm when fragment sizes are known, otherwise normalised), and writes image
-panels to TensorBoard every N steps. The optimiser is SGD with momentum (the authors' code), Adam or AdamW, with
+fragment accuracy, coordinate error in mm when fragment sizes are known, otherwise normalised; per step in
+training, per epoch through :class:`~epos_lightning.lit.metrics.PixelMetricSums` in validation and test), and
+writes image panels to TensorBoard every N steps. Pose-level validation is
+:class:`~epos_lightning.lit.pose_validation.PoseValidation`, which the module owns; inference outside training
+goes through ``inference.PoseEstimator.for_module``. The optimiser is SGD with momentum (the authors' code), Adam or AdamW, with
 weight decay on convolution weights only, an optional linear warm-up and a polynomial learning-rate decay to 0 at the
 end of the run: at ``max_steps``, or, with ``decay_by_time``, at the trainer's ``max_time`` when that comes first (a
 time-capped run then ends annealed whatever the machine's speed). Written by hand: the parameter grouping for weight
@@ -26,7 +29,10 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 
 from epos_lightning.fitting import FitOptions
+from epos_lightning.inference import PoseEstimator, batch_targets
+from epos_lightning.lit.metrics import PixelMetricSums
 from epos_lightning.lit.panels import epos_panels
+from epos_lightning.lit.pose_validation import PoseValidation
 from epos_lightning.model import (
     BackboneName,
     EposNet,
@@ -166,12 +172,8 @@ class EposModule(LightningModule):
             if not bool(torch.isfinite(centers).all()):
                 raise ValueError("fragment_centers: expected finite coordinates in mm")
         self.register_buffer("fragment_centers_mm", centers)
-        self._val_stats: torch.Tensor | None = None
-        self._evaluator = None
-        self._pose_records: list = []
-        self._pose_images = 0
-        self._pose_times: list = []
-        self.last_pose_scores = None
+        self.pixel_sums = PixelMetricSums(num_objects)  # validation and test, reset at each epoch start
+        self.pose_validator = PoseValidation(pose_val_images)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint trained for another object set, fragment count or backbone, naming the setting."""
@@ -227,14 +229,7 @@ class EposModule(LightningModule):
                 if value is not None:
                     self.log(f"train/{name}", value, on_step=True, on_epoch=False, batch_size=image.shape[0])
         else:
-            # Validation accumulates counts and reduces them once per epoch (see on_validation_epoch_end): a
-            # dataset-level IoU, and every rank takes part in the same collectives even when its batches lack
-            # foreground.
-            stats = torch.cat([metrics.obj_inter, metrics.obj_union, torch.stack([
-                (metrics.pred_frag == batch["frag_label"][out.index[:, 0], out.index[:, 2], out.index[:, 3]]).sum(),
-                torch.tensor(out.index.shape[0], device=image.device),
-                metrics.pixel_coord_err.sum()]).double()])
-            self._val_stats = stats if self._val_stats is None else self._val_stats + stats
+            self.pixel_sums.update(metrics)
         return terms, out, metrics
 
     def _metric_values(self, metrics: PixelMetrics) -> dict[str, torch.Tensor | None]:
@@ -250,7 +245,7 @@ class EposModule(LightningModule):
             self.logger.log_hyperparams(self.hparams, metrics)
 
     def on_validation_epoch_start(self) -> None:
-        self._val_stats = None
+        self.pixel_sums.reset()
 
     # -- steps -----------------------------------------------------------------------------------------------
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
@@ -269,62 +264,10 @@ class EposModule(LightningModule):
             self._log_panels(batch, out, metrics, "val")
         self.pose_validation_step(batch, batch_idx)
 
-    # == pose-level validation =============================================================================
-    def _pose_evaluator(self, batch: dict[str, torch.Tensor]):
-        if self._evaluator is None:
-            from epos_lightning.eval import Bop19Evaluator
-
-            dm = getattr(self.trainer, "datamodule", None)
-            models = getattr(dm, "models", None)
-            if models is None or len(models) != self.hparams.num_objects:
-                raise ValueError("model.pose_validation: needs a DataModule with the object models (`models`, one "
-                                 f"per object: {self.hparams.num_objects}), such as EposDataModule")
-            errors = ("vsd", "mssd", "mspd") if bool(batch["has_depth"].all()) else ("mssd", "mspd")
-            self._evaluator = Bop19Evaluator(models, im_width=int(batch["image"].shape[-1]), error_types=errors)
-        return self._evaluator
-
     def pose_validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int, stage: str = "val") -> None:
-        """Full inference (correspondences + fitting) on up to ``pose_val_images`` validation images per epoch;
-        BOP19 errors are accumulated as per-image records for :meth:`pose_validation_epoch_end`."""
-        hp = self.hparams
-        if not hp.pose_validation or self.trainer.sanity_checking:
-            return
-        take = min(batch["image"].shape[0], hp.pose_val_images - self._pose_images)
-        if take <= 0:
-            return
-        evaluator = self._pose_evaluator(batch)
-        targets = self.batch_targets(batch)[:take]
-        est = self.pose_estimator()(batch["image"][:take], batch["K"][:take], targets)
-        self._pose_records.extend(self.pose_records(evaluator, batch, est, targets))
-        panels = []
-        if batch_idx == 0 and self.trainer.is_global_zero and isinstance(self.logger, TensorBoardLogger):
-            panels = [self.pose_overlay(evaluator.renderer, batch, est, b) for b in range(min(take, 4))]
-        self._pose_images += take
-        self._pose_times.append([est.times.network / take, est.times.correspondences / take,
-                                 est.times.fitting / take, take])
-        if panels:
-            self.logger.experiment.add_images(f"{stage}/poses", torch.stack(panels), self.global_step)
-
-    def pose_validation_epoch_end(self, stage: str = "val") -> None:
-        """Gather the records of all ranks, score them by the BOP19 procedure and log the average recalls."""
-        if not self.hparams.pose_validation or self.trainer.sanity_checking:
-            return
-        from epos_lightning.eval import gather_records, score_records
-
-        records = gather_records(self._pose_records)
-        if records:
-            scores = score_records(records)
-            self.last_pose_scores = scores
-            for name in ("ar", "ar_vsd", "ar_mssd", "ar_mspd"):
-                value = getattr(scores, name)
-                if value is not None:
-                    self.log(f"{stage}/{name}", float(value), rank_zero_only=True)
-            if self._pose_times:
-                t = torch.tensor(self._pose_times, dtype=torch.float64)
-                w = t[:, 3] / t[:, 3].sum()
-                for i, part in enumerate(("network", "correspondences", "fitting")):
-                    self.log(f"{stage}/seconds_per_image_{part}", float((t[:, i] * w).sum()), rank_zero_only=True)
-        self._pose_records, self._pose_images, self._pose_times = [], 0, []
+        """Full inference on up to ``pose_val_images`` images per epoch (:class:`~.pose_validation.PoseValidation`)."""
+        if self.hparams.pose_validation and not self.trainer.sanity_checking:
+            self.pose_validator.step(self, batch, batch_idx, stage)
 
     def on_validation_epoch_end(self) -> None:
         self._evaluation_epoch_end("val")
@@ -335,92 +278,26 @@ class EposModule(LightningModule):
         self.pose_validation_step(batch, batch_idx, stage="test")
 
     def on_test_epoch_start(self) -> None:
-        self._val_stats = None
+        self.pixel_sums.reset()
 
     def on_test_epoch_end(self) -> None:
         self._evaluation_epoch_end("test")
 
     def _evaluation_epoch_end(self, stage: str) -> None:
-        """Log the epoch's pixel metrics from counts summed over batches and ranks, then the pose-level ones."""
-        m = self.hparams.num_objects
-        stats = self._val_stats
-        if stats is None:
-            stats = torch.zeros(2 * m + 3, dtype=torch.float64, device=self.device)
-        stats = self.trainer.strategy.reduce(stats, reduce_op="sum")
-        inter, union, (correct, fg, err_sum) = stats[:m], stats[m:2 * m], stats[2 * m:]
-        present = union > 0
-        # The values are equal on every rank already; sync_dist only keeps Lightning from warning about them.
-        if bool(present.any()):
-            self.log(f"{stage}/obj_iou", (inter[present] / union[present]).mean().float(), sync_dist=True)
-        if fg > 0:
-            unit = "coord_err_norm" if bool(torch.isnan(self.fragment_sizes_mm).any()) else "coord_err_mm"
-            self.log(f"{stage}/frag_acc", (correct / fg).float(), sync_dist=True)
-            self.log(f"{stage}/{unit}", (err_sum / fg).float(), sync_dist=True)
-        self._val_stats = None
-        self.pose_validation_epoch_end(stage)
-
-
-    @staticmethod
-    def batch_targets(batch: dict[str, torch.Tensor]) -> list[list[tuple[int, int]]]:
-        """Localisation targets of a batch: per image, (object index, instance count) from ``target_counts``
-        (BOP19: GT instances with visib_fract >= 0.1; for image folders: the user's list)."""
-        return [[(k, int(c)) for k, c in enumerate(counts.tolist()) if c > 0] for counts in batch["target_counts"]]
-
-    @staticmethod
-    def pose_records(evaluator, batch: dict[str, torch.Tensor], estimates, targets: list[list[tuple[int, int]]]
-                     ) -> list:
-        """BOP19 error records (``eval.ImageRecord``) of the first ``len(targets)`` images of a batch.
-
-        Args:
-            evaluator: a ``Bop19Evaluator`` whose models are the module's objects, in object-index order.
-            batch: the batch (GT poses, visibilities, K at input resolution, depth when VSD is computed).
-            estimates: ``PoseEstimates`` of those images (image indices into the batch).
-            targets: per image, (object index, instance count), as :meth:`batch_targets` gives them.
-        """
-        obj_ids = [m.obj_id for m in evaluator.models]
-        records = []
-        for b in range(len(targets)):
-            valid = batch["gt_valid"][b].cpu()
-            sel = (estimates.image == b).nonzero().flatten()
-            records.append(evaluator.image_record(
-                int(batch["scene_id"][b]), int(batch["im_id"][b]),
-                {obj_ids[k]: c for k, c in targets[b]}, [obj_ids[k] for k in batch["gt_obj"][b][valid].tolist()],
-                batch["gt_R"][b][valid].double().cpu(), batch["gt_t"][b][valid].double().cpu(),
-                batch["gt_visib"][b][valid].double().cpu(), [obj_ids[k] for k in estimates.obj[sel].tolist()],
-                estimates.score[sel].double(), estimates.R_m2c[sel].double(), estimates.t_m2c[sel].double(),
-                batch["K"][b].double().cpu().numpy(),
-                depth_mm=batch["depth_mm"][b].cpu().numpy() if "vsd" in evaluator.error_types else None))
-        return records
-
-    @staticmethod
-    def pose_overlay(renderer, batch: dict[str, torch.Tensor], estimates, b: int) -> torch.Tensor:
-        """(3, H, W) image ``b`` of a batch with the contours of its GT (green) and estimated (red) poses."""
-        from epos_lightning.render.renderer import Instance
-        from epos_lightning.vis import draw_pose_overlay
-
-        valid = batch["gt_valid"][b].cpu()
-        gts = [Instance(int(k), R.double().numpy(), t.double().numpy()) for k, R, t in
-               zip(batch["gt_obj"][b][valid].tolist(), batch["gt_R"][b][valid].cpu(), batch["gt_t"][b][valid].cpu())]
-        sel = (estimates.image == b).nonzero().flatten().tolist()
-        ests = [Instance(int(estimates.obj[e]), estimates.R_m2c[e].double().numpy(),
-                         estimates.t_m2c[e].double().numpy()) for e in sel]
-        return draw_pose_overlay(batch["image"][b], batch["K"][b].double().cpu().numpy(), renderer, ests, gts)
+        """Log the epoch's pixel metrics (counts summed over batches and ranks), then the pose-level ones."""
+        unit = "coord_err_norm" if bool(torch.isnan(self.fragment_sizes_mm).any()) else "coord_err_mm"
+        for name, value in self.pixel_sums.compute().items():
+            # Equal on every rank already; sync_dist only keeps Lightning from warning about them.
+            self.log(f"{stage}/{unit if name == 'coord_err' else name}", value, sync_dist=True)
+        self.pixel_sums.reset()
+        if self.hparams.pose_validation and not self.trainer.sanity_checking:
+            self.pose_validator.epoch_end(self, stage)
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int):
         """Poses of the batch's targets (``PoseEstimates``); with a bare image tensor, the network output."""
         if not isinstance(batch, dict):
             return self(batch)
-        return self.pose_estimator()(batch["image"], batch["K"], self.batch_targets(batch))
-
-    def pose_estimator(self, net=None):
-        """The inference of the method on this network and these fragments, with the module's settings; ``net``
-        replaces the network (e.g. ``inference.oracle.OracleNet``: the same fitting on GT-derived outputs)."""
-        from epos_lightning.inference import PoseEstimator
-
-        hp = self.hparams
-        return PoseEstimator(self.net if net is None else net, self.fragment_centers_mm, self.fragment_sizes_mm,
-                             tau_a=hp.tau_a, tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,
-                             use_regression=hp.use_regression, fit=self.fit_settings)
+        return PoseEstimator.for_module(self)(batch["image"], batch["K"], batch_targets(batch))
 
     def _log_panels(self, batch, out: EposSparseOutput, metrics: PixelMetrics, stage: str) -> None:
         if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:

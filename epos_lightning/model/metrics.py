@@ -29,6 +29,7 @@ class PixelMetrics:
         pred_obj_label: (B, h, w) argmax object label (0 background).
         pixel_coord_err: (P,) per-foreground-pixel coordinate error, same unit as ``coord_err``.
         pred_frag: (P,) argmax fragment of the GT object at each foreground pixel.
+        frag_hit: (P,) bool, whether that is the GT fragment.
         obj_inter, obj_union: (m,) float64 per-object intersection and union pixel counts, for accumulating a
             dataset-level IoU over batches.
     """
@@ -40,6 +41,7 @@ class PixelMetrics:
     pred_obj_label: torch.Tensor
     pixel_coord_err: torch.Tensor
     pred_frag: torch.Tensor
+    frag_hit: torch.Tensor
     obj_inter: torch.Tensor
     obj_union: torch.Tensor
 
@@ -79,8 +81,9 @@ def pixel_metrics(
     coord_err_mm = fragment_sizes_mm is not None
     if coord_err_mm:
         err = err * fragment_sizes_mm.to(err)[k, gt_frag]
-    frag_acc = (pred_frag == gt_frag).float().mean() if P else None
+    frag_hit = pred_frag == gt_frag
+    frag_acc = frag_hit.float().mean() if P else None
     coord_err = err.mean() if P else None
     return PixelMetrics(obj_iou=obj_iou, frag_acc=frag_acc, coord_err=coord_err, coord_err_mm=coord_err_mm,
-                        pred_obj_label=pred, pixel_coord_err=err, pred_frag=pred_frag,
+                        pred_obj_label=pred, pixel_coord_err=err, pred_frag=pred_frag, frag_hit=frag_hit,
                         obj_inter=inter, obj_union=union)

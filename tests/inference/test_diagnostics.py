@@ -172,7 +172,6 @@ def test_oracle_outputs_are_perfect_at_every_level(scene):
 
 def test_oracle_correspondences_give_ar_one(scene):
     from epos_lightning.inference.oracle import OracleNet
-    from epos_lightning.lit.module import EposModule
 
     models, frags, batch, _ = scene
     centers, sizes = _centers_sizes(frags)
@@ -181,7 +180,7 @@ def test_oracle_correspondences_give_ar_one(scene):
         batch["image"], batch["K"], targets)
     W = batch["image"].shape[-1]
     evaluator = Bop19Evaluator(models, im_width=W, error_types=("mssd", "mspd"))
-    scores = score_records(EposModule.pose_records(evaluator, batch, est, targets), ("mssd", "mspd"))
+    scores = score_records(evaluator.batch_records(batch, est, targets), ("mssd", "mspd"))
     assert scores.ar_mssd == 1.0 and scores.ar_mspd == 1.0
     # The independent definition: each target GT has an estimate of its object below the smallest thresholds,
     # MSSD (max surface distance, min over symmetries) < 0.05 diameter and MSPD < 5 px at 640 px width.

@@ -65,7 +65,7 @@ def test_pose_validation_logs_bop_recalls(tmp_path):
     trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=logger, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0)
     trainer.fit(module, dm)
-    scores = module.last_pose_scores
+    scores = module.pose_validator.last_scores
     assert scores is not None and scores.num_images == 3
     assert set(scores.errors_computed) == {"vsd", "mssd", "mspd"}  # synthetic validation images carry depth
     assert 0.0 <= scores.ar <= 1.0
