@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine:
 #   make demo   builds the environment, then runs the demo on the embedded procedural objects
-#   make test   builds the environment, then runs the test suite
+#   make test   builds the environment, then runs the linter (ruff) and the test suite
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
@@ -26,6 +26,7 @@ gl:
 	@bash scripts/ensure_gl.sh
 
 test: $(STAMP) gl
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 demo: $(STAMP) gl

@@ -31,7 +31,8 @@ def run_doctor() -> int:
     from epos_lightning.render.gl import choose_gl_platform
 
     print(f"python   {platform.python_version()} ({sys.executable})")
-    print(f"torch    {torch.__version__}; CUDA {'available: ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'not available'}")
+    cuda = f"available: {torch.cuda.get_device_name()}" if torch.cuda.is_available() else "not available"
+    print(f"torch    {torch.__version__}; CUDA {cuda}")
     gl_platform, why = choose_gl_platform()
     print(f"OpenGL   {gl_platform} ({why})")
     try:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, KeyError, argparse.ArgumentError)
 MAX_MESSAGE = 600

@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> None:
     frags = [load_or_compute_fragments(m.vertices, a.fragments) for m in models]
     W, H = a.width, a.height
     print(f"GT maps at stride 4 for {W}x{H} images, {a.fragments} fragments, 1 core (torch threads = 1)")
-    print(f"{'objects':>7} | {'pyrender depth 640x480 (floor)':>30} | {'GT maps total':>13} | {'of which render':>15} | "
-          f"{'on top of rendering':>19}")
+    print(f"{'objects':>7} | {'pyrender depth 640x480 (floor)':>30} | {'GT maps total':>13} | "
+          f"{'of which render':>15} | {'on top of rendering':>19}")
     for n_obj in (1, 5):
         floor, total, render = gt_timing(models, frags, n_obj, W, H, a.images)
         print(f"{n_obj:>7} | {floor:>27.1f} ms | {total:>10.1f} ms | {render:>12.1f} ms | {total - render:>16.1f} ms")

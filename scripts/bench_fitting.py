@@ -4,9 +4,9 @@ correspondences (``../shared/bench/README.md`` describes the file format and the
 Every method runs in this one process at 4 px: the peers with 400 iterations, ours with ``FitOptions``' defaults
 (the paper's 400 and the adaptive extra ones; variant ``extra_iterations=0`` for the fixed 400). Several instances
 per problem are fitted by all peers sequentially, removing the whole pixels of each instance's inliers before the
-next fit (the lesson of the bench README); ours does it batched inside :func:`epos_lightning.fitting.fit_poses`. Accuracy uses the
-symmetry-aware MSPD/MSSD with the BOP thresholds, estimates matched greedily by score to the GT instances of
-their problem, recall over all GT instances, all computed by the package's BOP19 code
+next fit (the lesson of the bench README); ours does it batched inside :func:`epos_lightning.fitting.fit_poses`.
+Accuracy uses the symmetry-aware MSPD/MSSD with the BOP thresholds, estimates matched greedily by score to the GT
+instances of their problem, recall over all GT instances, all computed by the package's BOP19 code
 (:mod:`epos_lightning.fitting.benchmark`). Each method runs ``--repeat`` times (3), interleaved with the others,
 and the fastest run counts, so that a slow phase of a shared machine does not decide a ratio.
 

@@ -107,7 +107,8 @@ def run_single(args) -> dict:
 
 
 def _child(args, **over) -> dict:
-    cmd = [sys.executable, __file__, "--single", "--device", args.device, "--backbone", over.get("backbone", args.backbone),
+    cmd = [sys.executable, __file__, "--single", "--device", args.device,
+           "--backbone", over.get("backbone", args.backbone),
            "--output-stride", str(over.get("output_stride", args.output_stride)),
            "--fragments", str(over.get("fragments", args.fragments)), "--height", str(over.get("height", args.height)),
            "--width", str(over.get("width", args.width)), "--batch", str(over.get("batch", args.batch)),
@@ -155,8 +156,8 @@ def main(argv: list[str] | None = None) -> None:
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU ({threads} threads)"
     mem = "peak CUDA memory allocated" if args.device.startswith("cuda") else "peak RSS"
     stride = f" OS{args.output_stride}" if args.output_stride else ""
-    print(f"# bench_train: {args.backbone}{stride}, n={args.fragments}, {args.height}x{args.width}, batch {args.batch}, "
-          f"{device_name}, fg fraction {args.fg_fraction}, median of {args.steps} steps")
+    print(f"# bench_train: {args.backbone}{stride}, n={args.fragments}, {args.height}x{args.width}, "
+          f"batch {args.batch}, {device_name}, fg fraction {args.fg_fraction}, median of {args.steps} steps")
     print(f"| m | channels | heads | step time (s) | {mem} (MiB) | step increase (MiB) | head outputs (MiB) |")
     print("|---:|---:|---|---:|---:|---:|---:|")
     for m in args.objects:

@@ -103,7 +103,8 @@ def test_lmo_synth_config_trains_on_meshes_and_validates_on_the_real_images(tmp_
                   run=False)
     dm, hp = cli.datamodule, cli.model.hparams
     assert hp.backbone == "efficientnet_lite0" and hp.backbone_weights == "imagenet" and hp.pose_validation
-    assert dm.obj_ids == [1, 5, 6, 8, 9, 10, 11, 12] and hp.num_objects == 8 and tuple(dm.distance_mm) == (346.0, 1500.0)
+    assert dm.obj_ids == [1, 5, 6, 8, 9, 10, 11, 12] and hp.num_objects == 8
+    assert tuple(dm.distance_mm) == (346.0, 1500.0)
     dm.setup("fit")
     batch = next(iter(dm.val_dataloader()))  # the real images: no depth, no masks, read as they are
     assert batch["image"].shape[-2:] == (240, 320) and not bool(batch["has_depth"].any())
@@ -153,7 +154,8 @@ def test_predict_on_an_image_folder(tmp_path):
     def args(camera, targets):
         return ["predict", *tiny(tmp_path), "--data.predict_source", str(folder), "--ckpt_path", str(ckpt),
                 "--data.predict_camera", str(camera), "--data.predict_targets", targets,
-                "--model.fit.max_iterations", "30", "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
+                "--model.fit.max_iterations", "30",
+                "--trainer.callbacks+=epos_lightning.lit.callbacks.BopResultsWriter",
                 f"--trainer.callbacks.out_dir={out}"]
 
     run_cli(args(bop / "camera.json", "{2: 1, 5: 1}"))

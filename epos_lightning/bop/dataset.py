@@ -12,7 +12,7 @@ complaint, and the accessors say plainly when something asked for is not there.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import cache, cached_property
 from pathlib import Path
 
 import numpy as np
@@ -77,16 +77,16 @@ class BopDataset:
     def load_models(self, obj_ids: list[int] | None = None, evaluation: bool = False) -> list[ObjectModel]:
         return load_models(self.eval_models_dir if evaluation else self.models_dir, obj_ids)
 
-    @lru_cache(maxsize=None)
+    @cache  # noqa: B019 (a dataset lives as long as its process; the scene files are read once)
     def scene_camera(self, scene_id: int) -> dict[int, dict]:
         return io.read_scene_camera(self.scene_dir(scene_id) / "scene_camera.json")
 
-    @lru_cache(maxsize=None)
+    @cache  # noqa: B019 (a dataset lives as long as its process; the scene files are read once)
     def scene_gt(self, scene_id: int) -> dict[int, list[dict]]:
         p = self.scene_dir(scene_id) / "scene_gt.json"
         return io.read_scene_gt(p) if p.is_file() else {}
 
-    @lru_cache(maxsize=None)
+    @cache  # noqa: B019 (a dataset lives as long as its process; the scene files are read once)
     def scene_gt_info(self, scene_id: int) -> dict[int, list[dict]]:
         p = self.scene_dir(scene_id) / "scene_gt_info.json"
         return io.read_scene_gt_info(p) if p.is_file() else {}

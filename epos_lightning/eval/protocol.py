@@ -2,8 +2,8 @@
 greedy matching, and the correctness thresholds of each error type.
 
 Written by hand because no installable library provides it (the BOP toolkit pins numpy < 2 and cannot be a
-dependency); it follows the toolkit's ``scripts/eval_calc_errors.py``, ``pose_matching.py`` and ``score.py``, corner cases
-included:
+dependency); it follows the toolkit's ``scripts/eval_calc_errors.py``, ``pose_matching.py`` and ``score.py``,
+corner cases included:
 
 * Only targets count: estimates of an (image, object) that is not a target are ignored. Per target, the estimates
   are sorted by score, descending and stably (ties keep input order), and cut to the first ``inst_count`` before

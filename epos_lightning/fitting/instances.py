@@ -138,8 +138,8 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: tor
         hi = has.nonzero().squeeze(1)
         hp = index_problems(p, hi)
         Rf, tf, qf = refine(hp, valid[hi], R_best[hi], t_best[hi], q_best[hi], tau, opts.refine_iterations,
-                            True, graph_w, opts.tau_d, 0.9, min_inliers=opts.min_inliers, max_points=opts.refine_max_points,
-                            tau_select=opts.refine_tau_px, rtol=opts.refine_rtol)
+                            True, graph_w, opts.tau_d, 0.9, min_inliers=opts.min_inliers,
+                            max_points=opts.refine_max_points, tau_select=opts.refine_tau_px, rtol=opts.refine_rtol)
         R_best[hi], t_best[hi], q_best[hi] = Rf, tf, qf
     return SearchState(R=R_best, t=t_best, q=q_best, iterations=iters)
 

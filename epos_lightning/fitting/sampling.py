@@ -16,7 +16,8 @@ from epos_lightning.geometry.p3p import _cross, solve_p3p
 
 def subset_problems(p: Problems, idx: torch.Tensor, conf: torch.Tensor | None, valid: torch.Tensor) -> Problems:
     """The problems ``idx`` with their still valid correspondences ordered first, by decreasing confidence when
-    ``conf`` is given (the confidence-ordered sampler), else in index order (a stable partition, cheaper than a sort)."""
+    ``conf`` is given (the confidence-ordered sampler), else in index order (a stable partition, cheaper than a
+    sort)."""
     v = valid[idx]
     if conf is not None:
         c = torch.where(v, conf[idx], torch.full_like(conf[idx], -float("inf")))

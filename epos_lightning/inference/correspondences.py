@@ -121,7 +121,8 @@ def group_problems(corr: Correspondences, problems: list[tuple[int, int]],
     out = FittingProblems(
         image=torch.tensor([p[0] for p in problems], dtype=torch.int64, device=device),
         obj=torch.tensor([p[1] for p in problems], dtype=torch.int64, device=device),
-        points_2d=torch.zeros(Q, N, 2, dtype=dt, device=device), points_3d=torch.zeros(Q, N, 3, dtype=dt, device=device),
+        points_2d=torch.zeros(Q, N, 2, dtype=dt, device=device),
+        points_3d=torch.zeros(Q, N, 3, dtype=dt, device=device),
         confidences=torch.zeros(Q, N, dtype=dt, device=device),
         pixel_ids=torch.full((Q, N), -1, dtype=torch.int64, device=device),
         valid=torch.zeros(Q, N, dtype=torch.bool, device=device))

@@ -6,11 +6,12 @@ fragment accuracy, coordinate error in mm when fragment sizes are known, otherwi
 training, per epoch through :class:`~epos_lightning.lit.metrics.PixelMetricSums` in validation and test), and
 writes image panels to TensorBoard every N steps. Pose-level validation is
 :class:`~epos_lightning.lit.pose_validation.PoseValidation`, which the module owns; inference outside training
-goes through ``inference.PoseEstimator.for_module``. The optimiser is SGD with momentum (the authors' code), Adam or AdamW, with
-weight decay on convolution weights only, an optional linear warm-up and a polynomial learning-rate decay to 0 at the
-end of the run: at ``max_steps``, or, with ``decay_by_time``, at the trainer's ``max_time`` when that comes first (a
-time-capped run then ends annealed whatever the machine's speed). Written by hand: the parameter grouping for weight
-decay, the schedule's factor, the batch checks, and the glue; the optimisers and ``LambdaLR`` are torch's.
+goes through ``inference.PoseEstimator.for_module``. The optimiser is SGD with momentum (the authors' code), Adam
+or AdamW, with weight decay on convolution weights only, an optional linear warm-up and a polynomial learning-rate
+decay to 0 at the end of the run: at ``max_steps``, or, with ``decay_by_time``, at the trainer's ``max_time`` when
+that comes first (a time-capped run then ends annealed whatever the machine's speed). Written by hand: the parameter
+grouping for weight decay, the schedule's factor, the batch checks, and the glue; the optimisers and ``LambdaLR`` are
+torch's.
 
 Batch contract (a dict): ``image`` (B,3,H,W) float in [0,1]; ``K`` (B,3,3); ``obj_label``, ``frag_label`` (B,h,w)
 int64 at h = H/4, w = W/4; ``frag_coords`` (B,h,w,3); ``gt_obj`` (B,I), ``gt_R`` (B,I,3,3), ``gt_t`` (B,I,3),

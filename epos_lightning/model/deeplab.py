@@ -382,7 +382,7 @@ class EposNet(nn.Module):
         self.train()
 
     # -- modes -----------------------------------------------------------------------------------------------
-    def train(self, mode: bool = True) -> "EposNet":
+    def train(self, mode: bool = True) -> EposNet:
         """Set train/eval mode; frozen batch norms (all with ``freeze_bn``, else the frozen stages') stay in eval."""
         super().train(mode)
         if mode:

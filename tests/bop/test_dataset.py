@@ -17,7 +17,6 @@ from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.render import Instance, Renderer, render_gt_maps
 
 
-
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     models = procedural_objects(["box", "cylinder", "mug", "cube"])
@@ -38,7 +37,7 @@ def test_writer_round_trip(written):
         assert img.shape == (240, 320, 3) and depth.shape == (240, 320)
         gts, infos, masks = ds.gt(key), ds.gt_info(key), ds.masks_visib(key)
         assert len(gts) == len(infos) == len(masks) >= 3
-        for g, inf, m in zip(gts, infos, masks):
+        for _g, inf, m in zip(gts, infos, masks):
             assert inf["px_count_visib"] == m.sum()
             assert 0.0 <= inf["visib_fract"] <= 1.0
             assert inf["px_count_all"] >= inf["px_count_visib"]
@@ -143,10 +142,10 @@ def test_missing_and_broken_files(tmp_path, written):
         BopDataset(root, "val")
     (root / "camera.json").write_text('{"fx": 1}')
     with pytest.raises(ValueError, match="camera.json: field 'fy' is missing"):
-        BopDataset(root, "test").camera
+        _ = BopDataset(root, "test").camera
     (root / "test_targets_bop19.json").write_text('[{"scene_id": 1, "im_id": 0, "obj_id": 1}]')
     with pytest.raises(ValueError, match="target 0: field 'inst_count' is missing"):
-        BopDataset(root, "test").targets
+        _ = BopDataset(root, "test").targets
 
 
 def test_atomic_writers_leave_nothing_on_failure(tmp_path):

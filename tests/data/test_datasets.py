@@ -117,7 +117,7 @@ def test_datamodule_links_and_loaders(tmp_path):
     aug = dm.on_after_batch_transfer(batch, 0)
     assert not torch.equal(aug["image"], batch["image"]) and torch.equal(aug["obj_label"], batch["obj_label"])
     with pytest.raises(ValueError, match="object_ids"):
-        EposDataModule(object_ids=[99]).models
+        _ = EposDataModule(object_ids=[99]).models
 
 
 def test_spawned_workers_after_the_parent_rendered(tmp_path):

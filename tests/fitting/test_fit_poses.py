@@ -146,7 +146,7 @@ def test_two_instances_and_scores(sampler):
     assert res.found.shape == (1, 3)
     assert res.found[0, :2].all()
     est = [(res.R_m2c[0, k].double().numpy(), res.t_m2c[0, k].double().numpy()) for k in range(2)]
-    for R, t in p[4]:
+    for _R, t in p[4]:
         d = min(np.linalg.norm(te - t) for _, te in est)
         assert d < 10.0
     # A third instance does not exist: if anything is returned for it, it must rank below the real ones.
@@ -291,8 +291,9 @@ def test_bad_intrinsics_zero_instances_and_empty():
     K[0, 0, 0] = float("nan")
     res = fit_poses(u, X, c, pix, K, torch.tensor([1, 0]), v)
     assert not res.found.any() and torch.isfinite(res.R_m2c).all()
-    empty = fit_poses(torch.zeros(0, 0, 2), torch.zeros(0, 0, 3), torch.zeros(0, 0), torch.zeros(0, 0, dtype=torch.long),
-                      torch.eye(3).expand(0, 3, 3), torch.zeros(0, dtype=torch.long))
+    empty = fit_poses(torch.zeros(0, 0, 2), torch.zeros(0, 0, 3), torch.zeros(0, 0),
+                      torch.zeros(0, 0, dtype=torch.long), torch.eye(3).expand(0, 3, 3),
+                      torch.zeros(0, dtype=torch.long))
     assert empty.found.shape == (0, 1)
 
 
@@ -452,7 +453,7 @@ def test_split_by_instances_stops_each_search_at_its_share():
     assert runs[True].iterations[0].tolist() == [64, 64]
     for res in runs.values():
         assert res.found[0].all()
-        for R, t in p[4]:
+        for _R, t in p[4]:
             assert min(np.linalg.norm(res.t_m2c[0, k].numpy() - t) for k in range(2)) < 5.0
 
 
@@ -469,7 +470,7 @@ def test_split_by_instances_counts_any_instance_left():
     assert runs[True].iterations[0, 0] < runs[False].iterations[0, 0], {s: r.iterations for s, r in runs.items()}
     res = runs[True]
     assert res.found[0].all()
-    for R, t in p[4]:
+    for _R, t in p[4]:
         assert min(np.linalg.norm(res.t_m2c[0, k].numpy() - t) for k in range(3)) < 10.0
 
 

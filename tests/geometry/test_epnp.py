@@ -2,9 +2,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from pnp_helpers import K_VGA, project, random_pose
 
 from epos_lightning.geometry.epnp import solve_epnp
-from pnp_helpers import K_VGA, project, random_pose
 
 
 def _batch(n_prob, n_pts, noise, seed):
@@ -52,6 +52,7 @@ def test_epnp_weights_mask_outliers(dtype):
                      weights=_t(w, dtype, "cpu"))
     for i, (R, t) in enumerate(poses):
         np.testing.assert_allclose(out.R_m2c[i].double().numpy(), R, atol=1e-3)
+        np.testing.assert_allclose(out.t_m2c[i].double().numpy(), t, atol=1.0)
 
 
 def test_epnp_degenerate_is_invalid_not_nan():
@@ -76,7 +77,8 @@ def test_epnp_singular_gauss_newton_gives_a_pose_not_an_error():
          [24.609500885009766, 38.530418395996094, -16.42196273803711],
          [4.034112453460693, -0.0703769326210022, -14.310694694519043],
          [-25.37203598022461, -5.127969264984131, 43.49702072143555]]
-    out = solve_epnp(torch.tensor([u]), torch.tensor([X]), torch.tensor([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])[None])
+    K = torch.tensor([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])[None]
+    out = solve_epnp(torch.tensor([u]), torch.tensor([X]), K)
     assert torch.isfinite(out.R_m2c).all() and torch.isfinite(out.t_m2c).all()
     assert torch.allclose(out.R_m2c[0] @ out.R_m2c[0].T, torch.eye(3), atol=1e-4)
 

@@ -2,9 +2,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from pnp_helpers import K_VGA, project, random_pose
 
 from epos_lightning.geometry.lm import refine_pose_lm, reprojection_errors
-from pnp_helpers import K_VGA, project, random_pose
 
 
 def _batch(n_prob, n_pts, seed):

@@ -2,9 +2,9 @@ import numpy as np
 import poselib
 import pytest
 import torch
+from pnp_helpers import random_pose
 
 from epos_lightning.geometry.p3p import solve_p3p
-from pnp_helpers import random_pose
 
 
 def _problems(n, seed):
