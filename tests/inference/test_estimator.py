@@ -64,3 +64,27 @@ def test_bad_targets(batch_and_frags):
         est(batch["image"], batch["K"], [[(0, 1)]])
     none = est(batch["image"], batch["K"], [[], []])
     assert len(none.score) == 0
+
+
+def test_estimator_options(batch_and_frags):
+    """The caps and the fitter settings reach the fit: too few correspondences give no estimate, the cap bounds each
+    problem, a dict of fit settings is the FitOptions with those fields, and a bad setting is named."""
+    from epos_lightning.fitting import FitOptions
+
+    models, frags, batch = batch_and_frags
+    centers, sizes = torch.stack([f.centers for f in frags]), torch.stack([f.sizes for f in frags])
+    net = OracleNet(len(models), 16).set_batch(batch)
+    targets = [[(int(k), 1)] for k in batch["gt_obj"][:, 0]]
+    none = PoseEstimator(net, centers, sizes, min_correspondences=10 ** 7)(batch["image"], batch["K"], targets)
+    assert len(none.score) == 0
+    full = PoseEstimator(net, centers, sizes)(batch["image"], batch["K"], targets)
+    capped = PoseEstimator(net, centers, sizes, max_correspondences=30)(batch["image"], batch["K"], targets)
+    assert len(capped.score) == 2 and int(full.num_correspondences.min()) > 30
+    assert capped.num_correspondences.tolist() == [30, 30]
+    est = PoseEstimator(net, centers, sizes, fit={"max_iterations": 64, "extra_iterations": 0})
+    assert est.fit == FitOptions(max_iterations=64, extra_iterations=0)
+    assert int(est(batch["image"], batch["K"], targets).iterations.max()) <= 64
+    with pytest.raises(ValueError, match="fit: .*unknown max_iters"):
+        PoseEstimator(net, centers, sizes, fit={"max_iters": 10})
+    with pytest.raises(ValueError, match="fragment_centers/fragment_sizes"):
+        PoseEstimator(net, centers, torch.full_like(sizes, float("nan")))
