@@ -38,8 +38,9 @@ model:
   backbone: efficientnet_lite0
   backbone_weights: imagenet
   freeze_bn: false
-  optimizer: adam
-  lr: 0.001
+  optimizer:
+    class_path: torch.optim.Adam
+    init_args: {lr: 0.001}
   fit:
     max_iterations: 400
   log_images_every_n_steps: 100

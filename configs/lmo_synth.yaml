@@ -37,8 +37,9 @@ model:
   backbone: efficientnet_lite0
   backbone_weights: imagenet
   freeze_bn: false
-  optimizer: adam
-  lr: 0.001
+  optimizer:
+    class_path: torch.optim.Adam
+    init_args: {lr: 0.001}
   log_images_every_n_steps: 150
   pose_validation: true
   pose_val_images: 20

@@ -36,8 +36,9 @@ trainer:
 model:
   backbone: mobilenet_v3_large
   freeze_bn: false
-  optimizer: adam
-  lr: 0.001
+  optimizer:
+    class_path: torch.optim.Adam
+    init_args: {lr: 0.001}
   log_images_every_n_steps: 500
 data:
   objects: null

@@ -35,9 +35,9 @@ model:
   backbone: resnet101
   freeze_bn: true
   frozen_stages: 4
-  optimizer: sgd
-  lr: 0.0001
-  momentum: 0.9
+  optimizer:
+    class_path: torch.optim.SGD
+    init_args: {lr: 0.0001, momentum: 0.9}
   weight_decay: 0.00004
   poly_power: 0.9
   log_images_every_n_steps: 1000

@@ -91,7 +91,10 @@ def test_paper_configs_build(tmp_path, lmo_dev, name):
                    "--trainer.logger.init_args.save_dir", str(tmp_path / "logs")], run=False)
     hp = cli.model.hparams
     assert hp.backbone == "resnet101" and hp.num_fragments == 64 and hp.num_objects == 3
-    assert hp.optimizer == "sgd" and hp.lr == 1e-4 and hp.freeze_bn
+    assert hp.optimizer["class_path"] == "torch.optim.SGD" and hp.optimizer["init_args"]["lr"] == 1e-4
+    assert hp.optimizer["init_args"]["momentum"] == 0.9 and hp.freeze_bn
+    opt = cli.model.configure_optimizers()["optimizer"]
+    assert isinstance(opt, torch.optim.SGD) and opt.defaults["lr"] == 1e-4 and opt.defaults["momentum"] == 0.9
     assert cli.datamodule.image_width == 640 and cli.model.hparams.max_steps == 200000
 
 

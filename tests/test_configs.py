@@ -64,4 +64,4 @@ def test_overlay_changes_exactly_what_it_names(capsys, name):
     for key, value in named.items():
         assert full[key] == value, f"{name}: {'.'.join(key)} is {full[key]!r}, the overlay says {value!r}"
     # the paper's settings come through untouched
-    assert full[("data", "num_fragments")] == 64 and full[("model", "optimizer")] == "sgd"
+    assert full[("data", "num_fragments")] == 64 and full[("model", "optimizer", "class_path")] == "torch.optim.SGD"

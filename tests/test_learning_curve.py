@@ -37,7 +37,7 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
     with pytest.raises(SystemExit):  # the run exists: extending it needs --resume
         lc.main([*common, "--budget-minutes", "1", *tiny(tmp_path)])
     with pytest.raises(SystemExit):  # other settings are another run
-        lc.main([*common, "--budget-minutes", "1", "--resume", *tiny(tmp_path), "--model.lr", "0.1"])
+        lc.main([*common, "--budget-minutes", "1", "--resume", *tiny(tmp_path), "--model.optimizer.lr", "0.1"])
     # the horizon ends this sitting; the budget is only a bound, wide for a loaded machine
     assert lc.main([*common, "--budget-minutes", "5", "--resume", *tiny(tmp_path)]) == 0
 

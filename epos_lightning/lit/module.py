@@ -6,12 +6,13 @@ fragment accuracy, coordinate error in mm when fragment sizes are known, otherwi
 training, per epoch through :class:`~epos_lightning.lit.metrics.PixelMetricSums` in validation and test), and
 writes image panels to TensorBoard every N steps. Pose-level validation is
 :class:`~epos_lightning.lit.pose_validation.PoseValidation`, which the module owns; inference outside training
-goes through ``inference.PoseEstimator.for_module``. The optimiser is SGD with momentum (the authors' code), Adam
-or AdamW, with weight decay on convolution weights only, an optional linear warm-up and a polynomial learning-rate
-decay to 0 at the end of the run: at ``max_steps``, or, with ``decay_by_time``, at the trainer's ``max_time`` when
-that comes first (a time-capped run then ends annealed whatever the machine's speed). Written by hand: the parameter
-grouping for weight decay, the schedule's factor, the batch checks, and the glue; the optimisers and ``LambdaLR`` are
-torch's.
+goes through ``inference.PoseEstimator.for_module``. The optimiser is any torch optimiser, given as LightningCLI's
+``model.optimizer: {class_path: torch.optim.SGD, init_args: {lr: 1e-4, momentum: 0.9}}`` (in Python a callable of
+the parameter groups), with weight decay on convolution weights only; the learning rate follows an optional linear
+warm-up and a polynomial decay to 0 at the end of the run: at ``max_steps``, or, with ``decay_by_time``, at the
+trainer's ``max_time`` when that comes first (a time-capped run then ends annealed whatever the machine's speed),
+unless ``model.lr_scheduler`` names another torch scheduler. Written by hand: the parameter grouping for weight
+decay, the schedule's factor, the batch checks, and the glue; the optimisers and schedulers are torch's.
 
 Batch contract (a dict): ``image`` (B,3,H,W) float in [0,1]; ``K`` (B,3,3); ``obj_label``, ``frag_label`` (B,h,w)
 int64 at h = H/4, w = W/4; ``frag_coords`` (B,h,w,3); ``gt_obj`` (B,I), ``gt_R`` (B,I,3,3), ``gt_t`` (B,I,3),
@@ -20,12 +21,15 @@ int64 at h = H/4, w = W/4; ``frag_coords`` (B,h,w,3); ``gt_obj`` (B,I), ``gt_R``
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.callbacks import Timer
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable, instantiate_class
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 
@@ -47,8 +51,24 @@ from epos_lightning.model import (
 from epos_lightning.model.loss import EposLossTerms
 from epos_lightning.utils import check_shape
 
-OptimizerName = Literal["sgd", "adam", "adamw"]
 HeadMode = Literal["gathered", "full"]
+
+
+def _factory(value, name: str, what: str):
+    """(callable, checkpoint spec) of an optimiser/scheduler setting: a class, a callable, or LightningCLI's
+    ``{class_path, init_args}``. The spec is that dict (for a class or a ``functools.partial`` of one with keyword
+    arguments; None for another callable), so that a checkpoint keeps the setting without pickling code."""
+    if isinstance(value, Mapping) and isinstance(value.get("class_path"), str):
+        spec = {"class_path": value["class_path"], "init_args": dict(value.get("init_args") or {})}
+        return functools.partial(instantiate_class, init=spec), spec
+    if isinstance(value, str) or not callable(value):
+        raise ValueError(f"{name}: expected {what} (in YAML `class_path: ...` with `init_args`), got {value!r}")
+    cls, kwargs = value, {}
+    if isinstance(value, functools.partial) and not value.args:
+        cls, kwargs = value.func, dict(value.keywords)
+    spec = {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": kwargs} if isinstance(cls, type) \
+        else None
+    return value, spec
 
 
 class EposModule(LightningModule):
@@ -76,9 +96,13 @@ class EposModule(LightningModule):
         object_set_digest: the DataModule's digest of the object set (linked); a checkpoint whose digest differs
             is refused on loading.
         lambda1, lambda2, huber_delta: loss weights and Huber delta (paper: 1, 100, 1).
-        optimizer: ``"sgd"`` (momentum, the authors' code), ``"adam"`` or ``"adamw"``.
-        lr: base learning rate (paper: 1e-4).
-        momentum: SGD momentum.
+        optimizer: the optimiser, a callable of the parameter groups (LightningCLI: a ``class_path`` with its
+            ``init_args``; default ``torch.optim.Adam`` with its defaults, lr 1e-3; the paper: SGD, lr 1e-4,
+            momentum 0.9, in ``configs/paper.yaml``). Its own ``weight_decay`` is unused: the groups set theirs.
+            A checkpoint keeps it as ``{class_path, init_args}``; one of a module built with another kind of
+            callable keeps None, which loads as the default.
+        lr_scheduler: optional torch scheduler, a callable of the optimiser, stepped every training step instead
+            of the poly decay (``warmup_steps``, ``poly_power``, ``decay_by_time`` then do nothing).
         weight_decay: applied to convolution weights only (not biases, batch norm, depthwise convolutions).
         poly_power: power of the polynomial decay to 0 over ``max_steps``.
         max_steps: length of the decay; ``None`` takes the trainer's estimated number of steps.
@@ -121,9 +145,8 @@ class EposModule(LightningModule):
         lambda1: float = 1.0,
         lambda2: float = 100.0,
         huber_delta: float = 1.0,
-        optimizer: OptimizerName = "sgd",
-        lr: float = 1e-4,
-        momentum: float = 0.9,
+        optimizer: OptimizerCallable = torch.optim.Adam,
+        lr_scheduler: LRSchedulerCallable | None = None,
         weight_decay: float = 4e-5,
         poly_power: float = 0.9,
         max_steps: int | None = None,
@@ -140,8 +163,11 @@ class EposModule(LightningModule):
         use_regression: bool = True,
     ):
         super().__init__()
-        if optimizer not in ("sgd", "adam", "adamw"):
-            raise ValueError(f"optimizer: expected 'sgd', 'adam' or 'adamw', got {optimizer!r}")
+        self.optimizer_factory, optimizer_spec = _factory(
+            torch.optim.Adam if optimizer is None else optimizer, "optimizer",
+            "a torch optimiser class or a callable of the parameter groups")
+        self.scheduler_factory, scheduler_spec = (None, None) if lr_scheduler is None else _factory(
+            lr_scheduler, "lr_scheduler", "None, a torch scheduler class or a callable of the optimiser")
         if head_mode not in ("gathered", "full"):
             raise ValueError(f"head_mode: expected 'gathered' or 'full', got {head_mode!r}")
         if max_steps is not None and max_steps < 1:
@@ -153,6 +179,10 @@ class EposModule(LightningModule):
         except TypeError as e:
             raise ValueError(f"fit: {e}") from None
         self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
+        # The checkpoint keeps {class_path, init_args} (what LightningCLI records already), never pickled code.
+        for key, spec in (("optimizer", optimizer_spec), ("lr_scheduler", scheduler_spec)):
+            if not isinstance(self.hparams.get(key), Mapping):
+                self.hparams[key] = spec
         self.net = EposNet(num_objects, num_fragments, backbone=backbone, weights=backbone_weights,
                            freeze_bn=freeze_bn, frozen_stages=frozen_stages, bn_momentum=bn_momentum,
                            separable=separable, channels_last=channels_last,
@@ -325,13 +355,10 @@ class EposModule(LightningModule):
 
     def configure_optimizers(self) -> dict[str, Any]:
         hp = self.hparams
-        groups = self.parameter_groups()
-        if hp.optimizer == "sgd":
-            opt = torch.optim.SGD(groups, lr=hp.lr, momentum=hp.momentum)
-        elif hp.optimizer == "adam":
-            opt = torch.optim.Adam(groups, lr=hp.lr)
-        else:
-            opt = torch.optim.AdamW(groups, lr=hp.lr)
+        opt = self.optimizer_factory(self.parameter_groups())
+        if self.scheduler_factory is not None:
+            sched = self.scheduler_factory(opt)
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
         total = hp.max_steps
         if total is None:
             total = self.trainer.estimated_stepping_batches
@@ -342,9 +369,9 @@ class EposModule(LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
 
     def lr_factor(self, step: int, total: int) -> float:
-        """The learning rate of ``step`` relative to ``lr``: linear warm-up, then ``(1 - progress) ** poly_power``
-        with progress the step fraction (or the spent fraction of ``max_time``, whichever is larger, with
-        ``decay_by_time``)."""
+        """The learning rate of ``step`` relative to the optimiser's: linear warm-up, then
+        ``(1 - progress) ** poly_power`` with progress the step fraction (or the spent fraction of ``max_time``,
+        whichever is larger, with ``decay_by_time``)."""
         hp = self.hparams
         progress = step / total
         if hp.decay_by_time:

@@ -4,6 +4,7 @@ written), weight-decay parameter groups, the poly schedule, fragment sizes, and 
 from __future__ import annotations
 
 import glob
+from functools import partial
 
 import pytest
 import torch
@@ -52,7 +53,7 @@ def test_fit_writes_tensorboard_scalars_and_images(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     torch.manual_seed(0)
-    model = _module(optimizer="adamw", lr=1e-3, log_images_every_n_steps=2, freeze_bn=True,
+    model = _module(optimizer=partial(torch.optim.AdamW, lr=1e-3), log_images_every_n_steps=2, freeze_bn=True,
                     fragment_sizes=torch.full((M, N), 12.0))
     logger = TensorBoardLogger(tmp_path, name="epos", default_hp_metric=False)
     trainer = Trainer(max_steps=3, accelerator="cpu", logger=logger, log_every_n_steps=1, limit_val_batches=1,
@@ -93,7 +94,7 @@ def test_fast_dev_run_with_normalised_coordinate_error():
 
 
 def test_weight_decay_groups_and_poly_schedule():
-    model = _module(weight_decay=4e-5, max_steps=10, lr=1e-4, optimizer="sgd", momentum=0.9)
+    model = _module(weight_decay=4e-5, max_steps=10, optimizer=partial(torch.optim.SGD, lr=1e-4, momentum=0.9))
     cfg = model.configure_optimizers()
     opt, sched = cfg["optimizer"], cfg["lr_scheduler"]["scheduler"]
     assert isinstance(opt, torch.optim.SGD) and opt.param_groups[0]["momentum"] == 0.9
@@ -114,7 +115,22 @@ def test_weight_decay_groups_and_poly_schedule():
     expected = [1e-4 * (1 - k / 10) ** 0.9 for k in range(10)]
     assert lrs == pytest.approx(expected, rel=1e-6)
     assert opt.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-12)
-    assert isinstance(_module(optimizer="adam", max_steps=5).configure_optimizers()["optimizer"], torch.optim.Adam)
+    assert isinstance(_module(max_steps=5).configure_optimizers()["optimizer"], torch.optim.Adam)  # the default
+
+
+def test_another_scheduler_replaces_the_poly_decay():
+    model = _module(max_steps=10, warmup_steps=3, optimizer=partial(torch.optim.AdamW, lr=1e-2, weight_decay=0.5),
+                    lr_scheduler=partial(torch.optim.lr_scheduler.StepLR, step_size=2, gamma=0.5))
+    cfg = model.configure_optimizers()
+    opt, sched = cfg["optimizer"], cfg["lr_scheduler"]["scheduler"]
+    assert isinstance(opt, torch.optim.AdamW) and isinstance(sched, torch.optim.lr_scheduler.StepLR)
+    assert [g["weight_decay"] for g in opt.param_groups] == [model.hparams.weight_decay, 0.0]  # the groups' own
+    lrs = []
+    for _ in range(6):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs == pytest.approx([1e-2, 1e-2, 5e-3, 5e-3, 2.5e-3, 2.5e-3])
 
 
 def test_warm_up_then_poly_decay_ending_at_the_time_budget(monkeypatch):
@@ -125,18 +141,18 @@ def test_warm_up_then_poly_decay_ending_at_the_time_budget(monkeypatch):
 
     from lightning.pytorch.callbacks import Timer
 
-    model = _module(max_steps=100, lr=1e-3, warmup_steps=4, poly_power=1.0, optimizer="adam")
+    model = _module(max_steps=100, warmup_steps=4, poly_power=1.0)
     assert [model.lr_factor(k, 100) for k in range(4)] == pytest.approx([0.25, 0.5 * 0.99, 0.75 * 0.98, 0.97])
     assert model.lr_factor(50, 100) == pytest.approx(0.5)
     timer = Timer(duration=timedelta(seconds=100))
     monkeypatch.setattr(timer, "time_elapsed", lambda stage="train": 80.0)
-    timed = _module(max_steps=100, lr=1e-3, poly_power=1.0, decay_by_time=True)
+    timed = _module(max_steps=100, poly_power=1.0, decay_by_time=True)
     timed._trainer = SimpleNamespace(callbacks=[timer])
     assert timed.lr_factor(10, 100) == pytest.approx(0.2)  # 80 % of the time spent, 10 % of the steps
     assert timed.lr_factor(90, 100) == pytest.approx(0.1)  # the steps are ahead
     model._trainer = SimpleNamespace(callbacks=[timer])
     assert model.lr_factor(10, 100) == pytest.approx(0.9)  # decay_by_time off: steps only
-    untimed = _module(max_steps=100, lr=1e-3, poly_power=1.0, decay_by_time=True)
+    untimed = _module(max_steps=100, poly_power=1.0, decay_by_time=True)
     untimed._trainer = SimpleNamespace(callbacks=[Timer(duration=None)])
     assert untimed.lr_factor(10, 100) == pytest.approx(0.9)  # no max_time: steps only
     with pytest.raises(ValueError, match="warmup_steps"):
@@ -144,8 +160,10 @@ def test_warm_up_then_poly_decay_ending_at_the_time_budget(monkeypatch):
 
 
 def test_bad_arguments_and_batch():
-    with pytest.raises(ValueError, match="optimizer"):
+    with pytest.raises(ValueError, match="optimizer: expected a torch optimiser"):
         _module(optimizer="rmsprop")
+    with pytest.raises(ValueError, match="lr_scheduler"):
+        _module(lr_scheduler="cosine")
     with pytest.raises(ValueError, match="fragment_sizes"):
         _module(fragment_sizes=[[1.0] * N])
     with pytest.raises(ValueError, match="fragment_centers"):
@@ -221,3 +239,21 @@ def test_lightning_cli_links_counts_and_fragment_tensors(monkeypatch):
     assert cli.model.hparams.num_objects == 3 and cli.model.hparams.num_fragments == 5
     assert cli.model.fragment_sizes_mm.shape == (3, 5) and float(cli.model.fragment_sizes_mm[0, 0]) == 7.0
     assert cli.model.fragment_centers_mm.shape == (3, 5, 3)
+
+
+def test_checkpoint_keeps_the_optimiser_as_class_path_and_init_args(tmp_path):
+    """A module built with a partial of a torch optimiser writes {class_path, init_args} into its checkpoint (no
+    pickled code), so the checkpoint loads with torch's safe loader and gives the same optimiser back."""
+    from lightning.pytorch import Trainer
+
+    model = _module(optimizer=partial(torch.optim.SGD, lr=0.1, momentum=0.5), max_steps=10)
+    assert model.hparams.optimizer == {"class_path": "torch.optim.sgd.SGD", "init_args": {"lr": 0.1, "momentum": 0.5}}
+    trainer = Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    trainer.strategy.connect(model)
+    trainer.save_checkpoint(tmp_path / "m.ckpt")
+    loaded = EposModule.load_from_checkpoint(tmp_path / "m.ckpt")  # weights_only loading
+    opt = loaded.configure_optimizers()["optimizer"]
+    assert isinstance(opt, torch.optim.SGD) and opt.defaults["lr"] == 0.1 and opt.defaults["momentum"] == 0.5
+    custom = _module(optimizer=lambda groups: torch.optim.Adam(groups, lr=5e-4))
+    assert custom.hparams.optimizer is None  # kept as None: it loads with the default
+    assert isinstance(_module(optimizer=None, max_steps=5).configure_optimizers()["optimizer"], torch.optim.Adam)

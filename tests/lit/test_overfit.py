@@ -1,6 +1,8 @@
 """It learns: EposModule overfits four rendered synthetic images on CPU (loss drops over 10x, object IoU > 0.9 in
 eval mode on those images)."""
 
+from functools import partial
+
 import lightning as L
 import pytest
 import torch
@@ -31,7 +33,7 @@ def test_overfits_four_images():
                          distance_mm=(200, 300), seed=0)
     loader = DataLoader([ds[i] for i in range(4)], batch_size=4)
     module = EposModule(num_objects=len(models), num_fragments=8, backbone="mobilenet_v3_large", freeze_bn=False,
-                        optimizer="adam", lr=2e-3, poly_power=0.0, log_images_every_n_steps=0)
+                        optimizer=partial(torch.optim.Adam, lr=2e-3), poly_power=0.0, log_images_every_n_steps=0)
     losses = _Losses()
     trainer = L.Trainer(max_steps=150, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, callbacks=[losses])
