@@ -35,10 +35,11 @@ def tiny(tmp_path, objs, photos):
 
 def test_from_meshes_to_poses_of_my_photos(tmp_path, capsys):
     from epos_lightning.bop import io, read_results_csv
+    from epos_lightning.bop.io import read_models_info
     from epos_lightning.data.datasets import default_intrinsics
     from epos_lightning.data.scenes import PhotoBackgrounds
     from epos_lightning.data.synthesize import render_scene
-    from epos_lightning.objects.model import load_models, read_models_info
+    from epos_lightning.objects.model import load_models
     from epos_lightning.objects.procedural import procedural_objects
     from epos_lightning.render.renderer import Renderer
 

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from epos_lightning.bop import io
-from epos_lightning.objects.model import ObjectModel, load_models, read_models_info
+from epos_lightning.bop.io import read_models_info
+from epos_lightning.objects.model import ObjectModel, load_models
 
 _IMAGE_DIRS = ("rgb", "gray")
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")

@@ -1,5 +1,6 @@
-"""BOP file formats: camera and scene JSON files, images, depth maps and masks, read with validation and written
-atomically, with the field names and encodings of the BOP toolkit (``docs/bop_datasets_format.md``).
+"""BOP file formats: camera and scene JSON files, ``models_info.json``, images, depth maps and masks, read with
+validation and written atomically, with the field names and encodings of the BOP toolkit
+(``docs/bop_datasets_format.md``).
 
 Small and dependency-free on purpose (the toolkit itself pins numpy < 2): JSON via the standard library, images via
 Pillow. Every reader names the file, the image id and the field when something is missing or malformed.
@@ -16,9 +17,11 @@ from PIL import Image
 from epos_lightning.utils import atomic_path, read_json, write_json_atomic
 
 
-def _num(value, where: str) -> float:
+def _num(value, where: str, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ValueError(f"{where}: expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{where}: expected a positive number, got {value!r}")
     return float(value)
 
 
@@ -148,6 +151,68 @@ def read_scene_gt_info(path: str | Path) -> dict[int, list[dict]]:
             infos.append(info)
         out[im_id] = infos
     return out
+
+
+def read_models_info(path: str | Path) -> dict[int, dict]:
+    """Read a BOP ``models_info.json``; keys become int ``obj_id``. Every field is validated.
+
+    Raises:
+        ValueError: naming the file, the object and the field that is missing or malformed.
+    """
+    path = Path(path)
+    raw = read_json(path)
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a JSON object keyed by obj_id")
+    out: dict[int, dict] = {}
+    for key, rec in raw.items():
+        try:
+            obj_id = int(key)
+        except ValueError:
+            raise ValueError(f"{path}: key {key!r} is not an integer obj_id") from None
+        where = f"{path}: obj_id {obj_id}"
+        if not isinstance(rec, dict):
+            raise ValueError(f"{where}: expected an object")
+        if "diameter" not in rec:
+            raise ValueError(f"{where}: field 'diameter' is missing")
+        clean = {"diameter": _num(rec["diameter"], f"{where}: field 'diameter'", positive=True)}
+        for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z"):
+            if k in rec:
+                clean[k] = _num(rec[k], f"{where}: field '{k}'")
+        if "symmetries_discrete" in rec:
+            syms = rec["symmetries_discrete"]
+            if not isinstance(syms, list):
+                raise ValueError(f"{where}: field 'symmetries_discrete' must be a list")
+            for i, s in enumerate(syms):
+                if not isinstance(s, list) or len(s) != 16:
+                    raise ValueError(f"{where}: symmetries_discrete[{i}] must be 16 numbers (a row-major 4x4)")
+                for x in s:
+                    _num(x, f"{where}: symmetries_discrete[{i}]")
+                check_rotation(np.asarray(s, dtype=np.float64).reshape(4, 4)[:3, :3],
+                               f"{where}: symmetries_discrete[{i}]")
+            clean["symmetries_discrete"] = [[float(x) for x in s] for s in syms]
+        if "symmetries_continuous" in rec:
+            syms = rec["symmetries_continuous"]
+            if not isinstance(syms, list):
+                raise ValueError(f"{where}: field 'symmetries_continuous' must be a list")
+            for i, s in enumerate(syms):
+                if not isinstance(s, dict) or "axis" not in s or "offset" not in s:
+                    raise ValueError(f"{where}: symmetries_continuous[{i}] needs 'axis' and 'offset'")
+                for k in ("axis", "offset"):
+                    if not isinstance(s[k], list) or len(s[k]) != 3:
+                        raise ValueError(f"{where}: symmetries_continuous[{i}].{k} must be 3 numbers")
+                    for x in s[k]:
+                        _num(x, f"{where}: symmetries_continuous[{i}].{k}")
+                if np.linalg.norm(s["axis"]) == 0:
+                    raise ValueError(f"{where}: symmetries_continuous[{i}].axis is the zero vector")
+            clean["symmetries_continuous"] = [{"axis": [float(a) for a in s["axis"]],
+                                               "offset": [float(o) for o in s["offset"]]} for s in syms]
+        out[obj_id] = clean
+    return out
+
+
+def write_models_info(path: str | Path, infos: dict[int, dict]) -> None:
+    """Write a BOP ``models_info.json`` (keys as strings, atomically)."""
+    write_json_atomic(path, {str(k): v for k, v in sorted(infos.items())})
 
 
 def read_test_targets(path: str | Path) -> list[dict]:

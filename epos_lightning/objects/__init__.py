@@ -1,4 +1,5 @@
-"""Objects: meshes in mm, BOP models_info and symmetries, surface fragments, and the procedural object set."""
+"""Objects: meshes in mm, their symmetries (read from BOP ``models_info``, whose format is ``bop.io``'s), surface
+fragments, and the procedural object set."""
 
 from epos_lightning.objects.fragments import (
     Fragments,
@@ -10,10 +11,8 @@ from epos_lightning.objects.model import (
     ObjectModel,
     load_mesh,
     load_models,
-    read_models_info,
     save_models,
     symmetry_transformations,
-    write_models_info,
 )
 
 __all__ = [
@@ -24,8 +23,6 @@ __all__ = [
     "load_models",
     "load_or_compute_fragments",
     "nearest_fragment",
-    "read_models_info",
     "save_models",
     "symmetry_transformations",
-    "write_models_info",
 ]

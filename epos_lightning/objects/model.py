@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from epos_lightning.bop.io import read_models_info, write_models_info
 from epos_lightning.geometry.rotations import rotation_about_axis
-from epos_lightning.utils import read_json, write_json_atomic
 
 #: BOP19 step for discretising continuous symmetries.
 MAX_SYM_DISC_STEP = 0.01
@@ -169,77 +169,6 @@ def symmetry_transformations(info: dict, max_sym_disc_step: float = MAX_SYM_DISC
             cont.append((R, -R @ offset + offset))
     pairs = disc if not cont else [(Rc @ Rd, Rc @ td + tc) for Rd, td in disc for Rc, tc in cont]
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
-
-
-def _check_number(value, where: str, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{where}: expected a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"{where}: expected a positive number, got {value!r}")
-    return float(value)
-
-
-def read_models_info(path: str | Path) -> dict[int, dict]:
-    """Read a BOP ``models_info.json``; keys become int ``obj_id``. Every field is validated.
-
-    Raises:
-        ValueError: naming the file, the object and the field that is missing or malformed.
-    """
-    path = Path(path)
-    raw = read_json(path)
-    if not isinstance(raw, dict):
-        raise ValueError(f"{path}: expected a JSON object keyed by obj_id")
-    out: dict[int, dict] = {}
-    for key, rec in raw.items():
-        try:
-            obj_id = int(key)
-        except ValueError:
-            raise ValueError(f"{path}: key {key!r} is not an integer obj_id") from None
-        where = f"{path}: obj_id {obj_id}"
-        if not isinstance(rec, dict):
-            raise ValueError(f"{where}: expected an object")
-        if "diameter" not in rec:
-            raise ValueError(f"{where}: field 'diameter' is missing")
-        clean = {"diameter": _check_number(rec["diameter"], f"{where}: field 'diameter'", positive=True)}
-        for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z"):
-            if k in rec:
-                clean[k] = _check_number(rec[k], f"{where}: field '{k}'")
-        if "symmetries_discrete" in rec:
-            syms = rec["symmetries_discrete"]
-            if not isinstance(syms, list):
-                raise ValueError(f"{where}: field 'symmetries_discrete' must be a list")
-            for i, s in enumerate(syms):
-                if not isinstance(s, list) or len(s) != 16:
-                    raise ValueError(f"{where}: symmetries_discrete[{i}] must be 16 numbers (a row-major 4x4)")
-                for x in s:
-                    _check_number(x, f"{where}: symmetries_discrete[{i}]")
-                R = np.asarray(s, dtype=np.float64).reshape(4, 4)[:3, :3]
-                if not np.allclose(R @ R.T, np.eye(3), atol=1e-2) or np.linalg.det(R) < 0:
-                    raise ValueError(f"{where}: symmetries_discrete[{i}] is not a proper rotation")
-            clean["symmetries_discrete"] = [[float(x) for x in s] for s in syms]
-        if "symmetries_continuous" in rec:
-            syms = rec["symmetries_continuous"]
-            if not isinstance(syms, list):
-                raise ValueError(f"{where}: field 'symmetries_continuous' must be a list")
-            for i, s in enumerate(syms):
-                if not isinstance(s, dict) or "axis" not in s or "offset" not in s:
-                    raise ValueError(f"{where}: symmetries_continuous[{i}] needs 'axis' and 'offset'")
-                for k in ("axis", "offset"):
-                    if not isinstance(s[k], list) or len(s[k]) != 3:
-                        raise ValueError(f"{where}: symmetries_continuous[{i}].{k} must be 3 numbers")
-                    for x in s[k]:
-                        _check_number(x, f"{where}: symmetries_continuous[{i}].{k}")
-                if np.linalg.norm(s["axis"]) == 0:
-                    raise ValueError(f"{where}: symmetries_continuous[{i}].axis is the zero vector")
-            clean["symmetries_continuous"] = [{"axis": [float(a) for a in s["axis"]],
-                                               "offset": [float(o) for o in s["offset"]]} for s in syms]
-        out[obj_id] = clean
-    return out
-
-
-def write_models_info(path: str | Path, infos: dict[int, dict]) -> None:
-    """Write a BOP ``models_info.json`` (keys as strings, atomically)."""
-    write_json_atomic(path, {str(k): v for k, v in sorted(infos.items())})
 
 
 def model_filename(obj_id: int) -> str:

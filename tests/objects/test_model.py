@@ -8,14 +8,13 @@ import numpy as np
 import pytest
 import trimesh
 
+from epos_lightning.bop.io import read_models_info, write_models_info
 from epos_lightning.objects import (
     ObjectModel,
     load_mesh,
     load_models,
-    read_models_info,
     save_models,
     symmetry_transformations,
-    write_models_info,
 )
 from epos_lightning.objects.model import mesh_diameter
 

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from epos_lightning.bop.io import read_models_info
 from epos_lightning.cli import main
 from epos_lightning.objects import fragments as fragments_module
-from epos_lightning.objects.model import load_models, read_models_info
+from epos_lightning.objects.model import load_models
 from epos_lightning.objects.prepare import hole_fraction, models_dir_of, prepare_objects
 from epos_lightning.objects.procedural import procedural_objects
 
