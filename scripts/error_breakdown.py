@@ -16,7 +16,7 @@ the symmetric ones and the others:
      ``epos_lightning.inference.diagnostics`` for "correct": on the instance's visible cells, re-projected by its GT
      pose within tau_r px, symmetry-aware);
   4. BOP19 AR_MSSD, AR_MSPD (and AR_VSD, AR with depth) of the network's poses, scored as pose validation does;
-  5. the same for poses fitted by the same estimator to GT-derived correspondences (``OracleNet``): what the
+  5. the same for poses fitted by the same estimator to GT-derived correspondences (``oracle_net``): what the
      fitter alone loses.
 
 Writes ``error_breakdown.md`` (the table), ``error_breakdown.json`` (the table's numbers, the settings and both

@@ -11,7 +11,7 @@ object, then over all objects, the symmetric ones and the others:
      :mod:`epos_lightning.inference.diagnostics` for "correct": on the instance's visible cells, re-projected by its GT
      pose within tau_r px, symmetry-aware);
   4. BOP19 AR_MSSD, AR_MSPD (and AR_VSD, AR with depth) of the network's poses, scored as pose validation does;
-  5. optionally the same for poses fitted by the same estimator to GT-derived correspondences (``OracleNet``): what
+  5. optionally the same for poses fitted by the same estimator to GT-derived correspondences (``oracle_net``): what
      the fitter alone loses.
 
 Written by hand: the accumulation and pooling; every measurement is a function of ``eval`` and ``inference``.
@@ -31,14 +31,13 @@ from epos_lightning.eval import Bop19Scores, score_records, valid_gt_mask
 from epos_lightning.eval.bop19 import Bop19Evaluator
 from epos_lightning.inference import PoseEstimator, batch_targets, establish_correspondences
 from epos_lightning.inference.diagnostics import (
-    FixedOutputNet,
     PixelCounts,
     check_correspondences,
     instance_map_from_gt,
     network_outputs,
     pixel_counts,
 )
-from epos_lightning.inference.oracle import OracleNet
+from epos_lightning.inference.oracle import FixedOutputNet, oracle_net
 from epos_lightning.vis import batch_pose_overlay
 
 #: Correct-correspondence counts a target instance is checked against: the estimator's minimum, and more.
@@ -117,7 +116,7 @@ class Breakdown:
         cpu = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         self.records += self.evaluator.batch_records(cpu, est, targets)
         if self.oracle:
-            oracle = PoseEstimator.for_module(module, OracleNet(self.m, self.n).set_batch(batch))(images, K, targets)
+            oracle = PoseEstimator.for_module(module, oracle_net(batch, self.m, self.n))(images, K, targets)
             self.oracle_records += self.evaluator.batch_records(cpu, oracle, targets)
         if self.overlays:
             self.panels += [batch_pose_overlay(self.evaluator.renderer, cpu, est, b) for b in range(len(targets))]

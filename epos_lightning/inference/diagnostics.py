@@ -12,7 +12,7 @@ Three levels below the BOP19 pose scores, each per object so that symmetric obje
   point predicted on a symmetric counterpart counts as correct). Which instance a cell shows is read from the GT
   maps themselves (:func:`instance_map_from_gt`), so several instances of one object are told apart;
 * one backbone pass serves both the correspondences and the fragment accuracy (:func:`network_outputs`), and
-  :class:`FixedOutputNet` hands that pass to ``inference.PoseEstimator`` in place of the network.
+  ``inference.oracle.FixedOutputNet`` hands that pass to ``inference.PoseEstimator`` in place of the network.
 
 Pure torch; no lightning.
 """
@@ -69,28 +69,6 @@ def network_outputs(net: torch.nn.Module, images: torch.Tensor, obj_label: torch
     finally:
         net.train(was_training)
     return NetworkOutputs(infer=infer, gt=gt)
-
-
-class FixedOutputNet(torch.nn.Module):
-    """Stands in for ``EposNet`` in ``inference.PoseEstimator``: ``forward_infer`` returns an output computed
-    before (e.g. ``network_outputs(...).infer``), so the estimator fits poses without a second network pass.
-
-    Args:
-        output: the inference-path output of the images the estimator will be called with.
-        tau_a: the object threshold it was computed with; the estimator must use the same.
-    """
-
-    def __init__(self, output: EposSparseOutput, tau_a: float):
-        super().__init__()
-        self.output, self.tau_a = output, float(tau_a)
-
-    def forward_infer(self, image: torch.Tensor, tau_a: float = 0.1) -> EposSparseOutput:
-        if float(tau_a) != self.tau_a:
-            raise ValueError(f"tau_a: the output was computed with tau_a={self.tau_a}, the estimator asks for {tau_a}")
-        if image.shape[0] != self.output.obj_logits.shape[0]:
-            raise ValueError(f"image: the output is of {self.output.obj_logits.shape[0]} images, got a batch of "
-                             f"{image.shape[0]}")
-        return self.output
 
 
 # ------------------------------------------------------------------------------------------------------ pixels

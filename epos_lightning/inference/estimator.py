@@ -100,7 +100,7 @@ class PoseEstimator:
     def for_module(cls, module, net: torch.nn.Module | None = None) -> PoseEstimator:
         """The estimator of a trained ``lit.EposModule``: its network, fragments and inference settings (``tau_a``,
         ``tau_b``, ``pose_max_correspondences``, ``use_regression``, ``fit``). ``net`` replaces the network (e.g.
-        ``inference.oracle.OracleNet``: the same fitting on GT-derived outputs)."""
+        ``inference.oracle.oracle_net``: the same fitting on GT-derived outputs)."""
         hp = module.hparams
         return cls(module.net if net is None else net, module.fragment_centers_mm, module.fragment_sizes_mm,
                    tau_a=hp.tau_a, tau_b=hp.tau_b, max_correspondences=hp.pose_max_correspondences,

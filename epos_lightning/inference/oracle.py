@@ -1,7 +1,9 @@
-"""Ground-truth "network" outputs: sparse outputs that reproduce a batch's GT maps exactly.
+"""Stand-in networks for the pose estimator: a fixed output (one computed earlier), and the ground-truth "network"
+whose sparse output reproduces a batch's GT maps exactly.
 
-Used to measure the fitter apart from the network (how well poses come out of perfect correspondences, one per
-pixel, as the GT maps assign them) and to test the inference path end to end without a trained model.
+The oracle is used to measure the fitter apart from the network (how well poses come out of perfect
+correspondences, one per pixel, as the GT maps assign them) and to test the inference path end to end without a
+trained model.
 """
 
 from __future__ import annotations
@@ -31,22 +33,35 @@ def oracle_output(obj_label: torch.Tensor, frag_label: torch.Tensor, frag_coords
     return EposSparseOutput(obj_logits=obj_logits, index=index, frag_logits=frag_logits, frag_coords=coords)
 
 
-class OracleNet(torch.nn.Module):
-    """Stands in for ``EposNet`` in ``PoseEstimator``: ``forward_infer`` returns the oracle output of the batch
-    given to :meth:`set_batch`."""
+class FixedOutputNet(torch.nn.Module):
+    """Stands in for ``EposNet`` in ``inference.PoseEstimator``: ``forward_infer`` returns an output given
+    beforehand (a network pass computed earlier, e.g. ``inference.diagnostics.network_outputs(...).infer``, or the
+    GT-derived :func:`oracle_net`), moved to the images' device, so the estimator fits poses to it.
 
-    def __init__(self, num_objects: int, num_fragments: int):
+    Args:
+        output: the inference-path output of the images the estimator will be called with.
+        tau_a: the object threshold it was computed with, which the estimator must use; None: any (an oracle's
+            one-hot object probabilities pass every threshold).
+    """
+
+    def __init__(self, output: EposSparseOutput, tau_a: float | None = None):
         super().__init__()
-        self.num_objects, self.num_fragments = num_objects, num_fragments
-        self._batch: dict | None = None
-
-    def set_batch(self, batch: dict) -> OracleNet:
-        self._batch = batch
-        return self
+        self.output, self.tau_a = output, None if tau_a is None else float(tau_a)
 
     def forward_infer(self, image: torch.Tensor, tau_a: float = 0.1) -> EposSparseOutput:
-        if self._batch is None:
-            raise RuntimeError("OracleNet: call set_batch(batch) first")
-        b = self._batch
-        return oracle_output(b["obj_label"].to(image.device), b["frag_label"].to(image.device),
-                             b["frag_coords"].to(image.device), self.num_objects, self.num_fragments)
+        if self.tau_a is not None and float(tau_a) != self.tau_a:
+            raise ValueError(f"tau_a: the output was computed with tau_a={self.tau_a}, the estimator asks for {tau_a}")
+        if image.shape[0] != self.output.obj_logits.shape[0]:
+            raise ValueError(f"image: the output is of {self.output.obj_logits.shape[0]} images, got a batch of "
+                             f"{image.shape[0]}")
+        o = self.output
+        if o.obj_logits.device == image.device:
+            return o
+        return EposSparseOutput(obj_logits=o.obj_logits.to(image.device), index=o.index.to(image.device),
+                                frag_logits=o.frag_logits.to(image.device), frag_coords=o.frag_coords.to(image.device))
+
+
+def oracle_net(batch: dict, num_objects: int, num_fragments: int) -> FixedOutputNet:
+    """The stand-in network whose output is :func:`oracle_output` of ``batch`` (its GT maps)."""
+    return FixedOutputNet(oracle_output(batch["obj_label"], batch["frag_label"], batch["frag_coords"], num_objects,
+                                        num_fragments))

@@ -23,14 +23,13 @@ from epos_lightning.eval import score_records, valid_gt_mask
 from epos_lightning.eval.bop19 import Bop19Evaluator
 from epos_lightning.inference import PoseEstimator, establish_correspondences
 from epos_lightning.inference.diagnostics import (
-    FixedOutputNet,
     check_correspondences,
     instance_map_from_gt,
     network_outputs,
     pixel_counts,
     symmetric_reprojection_error_px,
 )
-from epos_lightning.inference.oracle import oracle_output
+from epos_lightning.inference.oracle import FixedOutputNet, oracle_output
 from epos_lightning.objects import furthest_point_fragments
 from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.render import Instance, Renderer, render_gt_maps
@@ -171,12 +170,12 @@ def test_oracle_outputs_are_perfect_at_every_level(scene):
 
 
 def test_oracle_correspondences_give_ar_one(scene):
-    from epos_lightning.inference.oracle import OracleNet
+    from epos_lightning.inference.oracle import oracle_net
 
     models, frags, batch, _ = scene
     centers, sizes = _centers_sizes(frags)
     targets = _targets(batch)
-    est = PoseEstimator(OracleNet(len(models), N_FRAG).set_batch(batch), centers, sizes)(
+    est = PoseEstimator(oracle_net(batch, len(models), N_FRAG), centers, sizes)(
         batch["image"], batch["K"], targets)
     W = batch["image"].shape[-1]
     evaluator = Bop19Evaluator(models, im_width=W, error_types=("mssd", "mspd"))

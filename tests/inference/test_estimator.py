@@ -8,7 +8,7 @@ import torch
 from epos_lightning.data.datasets import SyntheticScenes
 from epos_lightning.geometry.camera import project_points, transform_points
 from epos_lightning.inference import PoseEstimator
-from epos_lightning.inference.oracle import OracleNet
+from epos_lightning.inference.oracle import oracle_net
 from epos_lightning.objects import furthest_point_fragments
 from epos_lightning.objects.procedural import procedural_objects
 
@@ -30,7 +30,7 @@ def test_oracle_outputs_give_back_the_gt_poses(batch_and_frags):
     models, frags, batch = batch_and_frags
     centers = torch.stack([f.centers for f in frags])
     sizes = torch.stack([f.sizes for f in frags])
-    net = OracleNet(len(models), 16).set_batch(batch)
+    net = oracle_net(batch, len(models), 16)
     est = PoseEstimator(net, centers, sizes)
     targets = []
     for b in range(2):
@@ -56,7 +56,7 @@ def test_oracle_outputs_give_back_the_gt_poses(batch_and_frags):
 
 def test_bad_targets(batch_and_frags):
     models, frags, batch = batch_and_frags
-    est = PoseEstimator(OracleNet(len(models), 16).set_batch(batch), torch.stack([f.centers for f in frags]),
+    est = PoseEstimator(oracle_net(batch, len(models), 16), torch.stack([f.centers for f in frags]),
                         torch.stack([f.sizes for f in frags]))
     with pytest.raises(ValueError, match="object index 9"):
         est(batch["image"], batch["K"], [[(9, 1)], []])
@@ -73,7 +73,7 @@ def test_estimator_options(batch_and_frags):
 
     models, frags, batch = batch_and_frags
     centers, sizes = torch.stack([f.centers for f in frags]), torch.stack([f.sizes for f in frags])
-    net = OracleNet(len(models), 16).set_batch(batch)
+    net = oracle_net(batch, len(models), 16)
     targets = [[(int(k), 1)] for k in batch["gt_obj"][:, 0]]
     none = PoseEstimator(net, centers, sizes, min_correspondences=10 ** 7)(batch["image"], batch["K"], targets)
     assert len(none.score) == 0
