@@ -43,6 +43,12 @@ def project_points(points_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return _kornia_project(points_cam, K.unsqueeze(-3))
 
 
+def cell_center(index, stride: int):
+    """Input-resolution coordinate of output cell ``index`` at ``stride``: ``s * index + (s - 1) / 2`` (the one place
+    of the rule; works on ints, numpy arrays and tensors)."""
+    return index * stride + (stride - 1) / 2.0
+
+
 def scale_intrinsics_to_stride(K: torch.Tensor, stride: int) -> torch.Tensor:
     """Intrinsics of the stride-``stride`` output grid (see the module docstring for the rule).
 
@@ -54,7 +60,7 @@ def scale_intrinsics_to_stride(K: torch.Tensor, stride: int) -> torch.Tensor:
     check_intrinsics(K)
     if not isinstance(stride, int) or stride < 1:
         raise ValueError(f"stride: expected a positive integer, got {stride!r}")
-    off = (stride - 1) / 2.0
+    off = cell_center(0, stride)
     Ks = K.clone()
     Ks[..., 0, 0] = K[..., 0, 0] / stride
     Ks[..., 0, 1] = K[..., 0, 1] / stride
@@ -70,9 +76,8 @@ def output_pixel_centers(height: int, width: int, stride: int, dtype=torch.float
     Shape:
         - output: (height, width, 2)
     """
-    off = (stride - 1) / 2.0
-    v = torch.arange(height, dtype=dtype, device=device) * stride + off
-    u = torch.arange(width, dtype=dtype, device=device) * stride + off
+    v = cell_center(torch.arange(height, dtype=dtype, device=device), stride)
+    u = cell_center(torch.arange(width, dtype=dtype, device=device), stride)
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     return torch.stack([uu, vv], dim=-1)
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from epos_lightning.geometry.camera import cell_center
 from epos_lightning.model.deeplab import EposSparseOutput
 from epos_lightning.utils import check_shape
 
@@ -76,8 +77,7 @@ def establish_correspondences(output: EposSparseOutput, fragment_centers: torch.
         xyz = g + h[:, None] * output.frag_coords[row, frag]
     else:
         xyz = g
-    off = (stride - 1) / 2.0
-    uv = torch.stack([j[row] * stride + off, i[row] * stride + off], dim=1).to(xyz.dtype)
+    uv = torch.stack([cell_center(j[row], stride), cell_center(i[row], stride)], dim=1).to(xyz.dtype)
     return Correspondences(batch=b[row], obj=obj, frag=frag, pixel_id=i[row] * w + j[row], points_2d=uv,
                            points_3d=xyz, confidence=a[row] * bprob[row, frag], obj_prob=a[row],
                            frag_prob=bprob[row, frag])

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from epos_lightning.geometry.camera import backproject_depth, scale_intrinsics_to_stride
+from epos_lightning.geometry.camera import backproject_depth, cell_center, scale_intrinsics_to_stride
 from epos_lightning.objects.fragments import Fragments, nearest_fragment
 from epos_lightning.render.renderer import Instance, Renderer
 
@@ -119,8 +119,8 @@ def render_gt_maps(renderer: Renderer, K: np.ndarray | torch.Tensor, instances: 
         if len(masks_visib) != len(instances):
             raise ValueError(f"masks_visib: expected {len(instances)} masks, got {len(masks_visib)}")
         # Nearest input pixel to each cell centre s*i + (s-1)/2 (rounding half up).
-        rows = np.floor(np.arange(h) * stride + (stride - 1) / 2.0 + 0.5).astype(np.int64).clip(0, image_height - 1)
-        cols = np.floor(np.arange(w) * stride + (stride - 1) / 2.0 + 0.5).astype(np.int64).clip(0, image_width - 1)
+        rows = np.floor(cell_center(np.arange(h), stride) + 0.5).astype(np.int64).clip(0, image_height - 1)
+        cols = np.floor(cell_center(np.arange(w), stride) + 0.5).astype(np.int64).clip(0, image_width - 1)
         keep = np.zeros_like(inst_map, dtype=bool)
         for k, m in enumerate(masks_visib):
             m = np.asarray(m, dtype=bool)
