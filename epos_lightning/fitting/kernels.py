@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import torch
 
-from epos_lightning.fitting.quality import PixelIndex, pixel_min
+from epos_lightning.fitting.quality import PixelIndex, pixel_max, pixel_min
 
 
 class Problems(NamedTuple):
@@ -71,10 +71,8 @@ def inlier_weights(e2: torch.Tensor, pixels: PixelIndex, valid: torch.Tensor, ta
 
 
 def count_inlier_pixels(w: torch.Tensor, pixels: PixelIndex) -> torch.Tensor:
-    B, H, N = w.shape
-    out = torch.zeros(B, H, pixels.num_slots + 1, dtype=w.dtype, device=w.device)
-    out.scatter_reduce_(2, pixels.index.unsqueeze(1).expand(B, H, N), w, reduce="amax", include_self=True)
-    return out[..., :-1].sum(-1).round().long()
+    """Pixels with an inlier among their correspondences (0/1 weights ``w``, (B, H, N)) -> (B, H) int64."""
+    return pixel_max(w, pixels.index, pixels.num_slots).sum(-1).round().long()
 
 
 # Element budget of one block of the large (problems, hypotheses, correspondences) evaluations on CPU: blocks of

@@ -11,6 +11,7 @@ import torch
 
 from epos_lightning.fitting.kernels import Problems, gather_rows, index_problems, pixels_of
 from epos_lightning.fitting.options import FitOptions
+from epos_lightning.fitting.quality import pixel_max
 from epos_lightning.geometry.p3p import _cross, solve_p3p
 
 
@@ -27,9 +28,8 @@ def subset_problems(p: Problems, idx: torch.Tensor, conf: torch.Tensor | None, v
         order = torch.empty_like(rank).scatter_(1, rank, torch.arange(v.shape[1], device=v.device).expand_as(rank))
     pixels = pixels_of(p, idx)
     # |U| of the remaining pixels: early stop and hypothesis comparison look at what is left to explain.
-    cnt = torch.zeros(len(idx), p.pixels.num_slots + 1, dtype=torch.long, device=v.device)
-    cnt.scatter_reduce_(1, pixels.index, v.long(), reduce="amax", include_self=True)
-    pixels = pixels._replace(num_pixels=cnt[:, :-1].sum(1))
+    has = pixel_max(v.unsqueeze(1).long(), pixels.index, pixels.num_slots)[:, 0]
+    pixels = pixels._replace(num_pixels=has.sum(1))
     sub = p if len(idx) == len(p.u) else index_problems(p._replace(pixels=None), idx)  # all: no copies
     return sub._replace(order=order, pixels=pixels)
 
