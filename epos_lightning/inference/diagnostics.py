@@ -27,6 +27,7 @@ import torch
 from epos_lightning.geometry.camera import output_pixel_centers, project_points, transform_points
 from epos_lightning.inference.correspondences import Correspondences
 from epos_lightning.model.deeplab import EposSparseOutput, confident_index, foreground_index
+from epos_lightning.model.metrics import object_iou_counts
 from epos_lightning.utils import check_intrinsics, check_shape
 
 # Elements of one (correspondences x symmetries x 3) block of the symmetric re-projection; bounds its memory.
@@ -133,10 +134,7 @@ def pixel_counts(output: EposSparseOutput, obj_label: torch.Tensor, frag_label: 
         raise ValueError("output: expected rows at the GT foreground pixels with their GT object "
                          "(foreground_index(obj_label)), as forward_train or network_outputs(...).gt give them")
     pred = output.obj_logits.argmax(dim=1)
-    valid = (obj_label >= 0) & (obj_label <= m)
-    gt_v, pred_v = obj_label[valid], pred[valid]
-    inter = torch.bincount(gt_v[gt_v == pred_v], minlength=m + 1)[1:]
-    union = torch.bincount(gt_v, minlength=m + 1)[1:] + torch.bincount(pred_v, minlength=m + 1)[1:] - inter
+    inter, union = object_iou_counts(pred, obj_label, m)
     b, k, i, j = output.index.unbind(1)
     frag_ok = output.frag_logits.argmax(dim=1) == frag_label[b, i, j]
     obj_ok = pred[b, i, j] == k + 1

@@ -16,7 +16,7 @@ from epos_lightning.model.deeplab import (
     gather_dense,
 )
 from epos_lightning.model.loss import IGNORE_LABEL, EposLossTerms, epos_loss
-from epos_lightning.model.metrics import PixelMetrics, pixel_metrics
+from epos_lightning.model.metrics import PixelMetrics, object_iou_counts, pixel_metrics
 
 __all__ = [
     "BACKBONES",
@@ -31,5 +31,6 @@ __all__ = [
     "EposLossTerms",
     "epos_loss",
     "PixelMetrics",
+    "object_iou_counts",
     "pixel_metrics",
 ]

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import torch
 
 from epos_lightning.model.deeplab import EposSparseOutput
-from epos_lightning.model.loss import IGNORE_LABEL
 
 
 @dataclass
@@ -46,6 +45,21 @@ class PixelMetrics:
     obj_union: torch.Tensor
 
 
+def object_iou_counts(pred: torch.Tensor, obj_label: torch.Tensor, num_objects: int):
+    """Per-object intersection and union cell counts of a predicted and a GT label map, (m,) int64 each, over the
+    cells whose GT label is an object or the background (0..m): the loss's ignore label and -1 count in neither.
+
+    Shape:
+        - pred, obj_label: (B, h, w) int64 -> (m,), (m,)
+    """
+    valid = (obj_label >= 0) & (obj_label <= num_objects)
+    gt_v, pred_v = obj_label[valid], pred[valid]
+    inter = torch.bincount(gt_v[gt_v == pred_v], minlength=num_objects + 1)[1:]
+    union = (torch.bincount(gt_v, minlength=num_objects + 1)[1:] + torch.bincount(pred_v, minlength=num_objects + 1)[1:]
+             - inter)
+    return inter, union
+
+
 @torch.no_grad()
 def pixel_metrics(
     output: EposSparseOutput,
@@ -53,22 +67,16 @@ def pixel_metrics(
     frag_label: torch.Tensor,
     frag_coords: torch.Tensor,
     fragment_sizes_mm: torch.Tensor | None = None,
-    ignore_index: int = IGNORE_LABEL,
 ) -> PixelMetrics:
-    """Pixel metrics of a training-path output (``output.index`` = foreground pixels with their GT object).
+    """Pixel metrics of a training-path output (``output.index`` = foreground pixels with their GT object); the IoU
+    counts are :func:`object_iou_counts`'.
 
     Shape:
         - obj_label, frag_label: (B, h, w); frag_coords: (B, h, w, 3); fragment_sizes_mm: (m, n) or None
     """
     m = output.obj_logits.shape[1] - 1
     pred = output.obj_logits.argmax(dim=1)
-    valid = obj_label != ignore_index
-    gt_v, pred_v = obj_label[valid], pred[valid]
-    conf = torch.bincount(gt_v * (m + 1) + pred_v, minlength=(m + 1) ** 2).view(m + 1, m + 1)[1:, 1:].double()
-    inter = conf.diagonal()
-    gt_count = torch.bincount(gt_v, minlength=m + 1)[1:].double()
-    pred_count = torch.bincount(pred_v, minlength=m + 1)[1:].double()
-    union = gt_count + pred_count - inter
+    inter, union = (c.double() for c in object_iou_counts(pred, obj_label, m))
     present = union > 0
     obj_iou = (inter[present] / union[present]).mean().float() if bool(present.any()) else None
 
