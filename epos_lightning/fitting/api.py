@@ -72,7 +72,7 @@ class PoseFitResult(NamedTuple):
 
 
 def _in_inference_mode(fn):
-    """Run ``fn`` under ``torch.inference_mode`` (about 5% less dispatch overhead per op on CPU) and return its
+    """Run ``fn`` under ``torch.inference_mode`` (less dispatch overhead per op on CPU) and return its
     tensors as ordinary ones (clones), which callers may modify in place."""
     @functools.wraps(fn)
     def run(*args, **kwargs):

@@ -48,7 +48,7 @@ def squared_errors(R: torch.Tensor, t: torch.Tensor, u: torch.Tensor, X: torch.T
     KR = (K.unsqueeze(1) @ R).reshape(B, H * 3, 3)
     Kt = (K.unsqueeze(1) @ t.unsqueeze(-1)).reshape(B, H * 3, 1)
     # One (3H, 3) x (3, N) product per problem; the (B, H, 3, N) layout keeps each coordinate row contiguous in N
-    # for the element-wise steps below (2-3x faster on CPU than the point-major layout).
+    # for the element-wise steps below (faster on CPU than the point-major layout).
     P = torch.baddbmm(Kt, KR, X.transpose(1, 2)).view(B, H, 3, N)
     z = P[:, :, 2]
     iz = z.clamp_min(1e-6).reciprocal_()

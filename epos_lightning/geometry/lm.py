@@ -8,8 +8,8 @@ rotation increment ``R <- exp([w]x) R``, ``t <- t + dt``, the damping adapted pe
 lowers that pose's cost), optionally with Huber weights re-computed at every iteration (IRLS) or with the weights
 re-selected from the current errors by the caller (the inlier re-selection of the RANSAC refinement, one loop
 instead of rounds of selection and LM). Each pose stops on its own and the batch shrinks to the poses still moving.
-The loop works on component-major points (B, 3, N), so every coordinate is a contiguous row (1.7x faster on CPU
-than (B, N, 3)).
+The loop works on component-major points (B, 3, N), so every coordinate is a contiguous row for the element-wise
+steps (faster on CPU than (B, N, 3); the figures are in the README's fitter benchmark).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def rodrigues(w: torch.Tensor) -> torch.Tensor:
     """Rotation matrices ``exp([w]x)`` of axis-angle vectors (radians).
 
     ``R = I + a [w]x + b [w]x^2`` with ``a = sin(th)/th`` and ``b = (1 - cos th)/th^2 = sinc(th/2)^2 / 2``, both
-    through ``torch.sinc``, which is exact at zero: no Taylor branch, which made the map 2-3x faster.
+    through ``torch.sinc``, which is exact at zero: no Taylor branch and no masking, so few ops per call.
 
     Shape:
         - w: (*, 3) -> (*, 3, 3)

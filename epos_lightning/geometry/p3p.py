@@ -11,8 +11,8 @@ batched. Every real solution with positive depths is returned with a validity ma
 
 The algebra is written on structures of arrays: every scalar of a sample (a coordinate, a matrix entry) is one
 contiguous vector over the batch, so each step is one vectorised operation instead of a reduction or a strided
-gather over trailing size-3 dimensions (on CPU this made the solver 2.2-2.6x faster than the same algebra on
-(*, 3, 3) tensors).
+gather over trailing size-3 dimensions (on CPU much faster than the same algebra on (*, 3, 3) tensors; the
+figures are in the README's fitter benchmark).
 """
 
 from __future__ import annotations
@@ -244,7 +244,7 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
                             _vnorm(_vcross(y[1], y[2])))
     nondegenerate = finite & (area > 1e3 * eps * size) & (size > 0) & (ray_sep > 1e-9)
     # Degenerate samples (collinear or coincident points, repeated rays, padding) would drive the algebra into
-    # denormal numbers, which are ~10x slower on CPU; solve a well-posed stand-in instead and mark it invalid.
+    # denormal numbers, which are very slow on CPU; solve a well-posed stand-in instead and mark it invalid.
     x_ref = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
     y_ref = [tuple(v / math.sqrt(sum(w * w for w in r)) for v in r)
              for r in ((a + 0.1, b + 0.2, c + 3.0) for a, b, c in x_ref)]
