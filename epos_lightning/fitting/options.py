@@ -30,15 +30,15 @@ class FitOptions:
         min_iterations: the early stops are not tested before this many iterations.
         confidence: if given (e.g. 0.99), also stop a problem as RANSAC does, once its iterations reach
             ``log(1 - confidence) / log(1 - w^3)``, w the share of valid correspondences within the threshold of
-            the best pose so far (checked after every chunk). ``None`` (the authors' setting, GC-RANSAC with
-            confidence 1): only ``tau_q`` and the budget end the search before ``max_iterations``. RANSAC's stop
-            lets the multi-instance problems end a search on a poor first instance (see the README's fitter
-            benchmark).
+            the best pose so far (checked after every chunk; k w^3 with ``split_by_instances``). ``None`` (the
+            authors' setting, GC-RANSAC with confidence 1): only ``tau_q`` and the budget end the search before
+            ``max_iterations``. RANSAC's stop lets the multi-instance problems end a search on a poor first
+            instance (see the README's fitter benchmark).
         extra_iterations: an adaptive budget for hard problems: a problem that reaches ``max_iterations`` goes on
             by up to this many iterations while its count ``log(1 - extra_confidence) / log(1 - w^3)`` is not met
-            (w as for ``confidence``), so a problem whose best pose explains few correspondences keeps sampling.
-            0: the paper's fixed budget. Hypotheses are cheap in a batch, and the fixed 400 miss the all-inlier
-            triplet of a few percent of the hardest problems.
+            (w and k as for ``confidence``), so a problem whose best pose explains few correspondences keeps
+            sampling. 0: the paper's fixed budget. Hypotheses are cheap in a batch, and the fixed 400 miss the
+            all-inlier triplet of a few percent of the hardest problems.
         extra_confidence: the confidence of that count.
         tau_t_px2: minimum 2D triangle area of a sample (px^2).
         tau_d: radius of the 5D neighbourhood graph ([u, v] px and 0.1 * xyz mm) of the spatial-coherence LO.
