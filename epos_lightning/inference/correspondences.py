@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from epos_lightning.geometry.camera import cell_center
-from epos_lightning.model.deeplab import EposSparseOutput
+from epos_lightning.model.outputs import EposSparseOutput
 from epos_lightning.utils import check_shape
 
 

@@ -26,8 +26,8 @@ import torch
 
 from epos_lightning.geometry.camera import output_pixel_centers, project_points, transform_points
 from epos_lightning.inference.correspondences import Correspondences
-from epos_lightning.model.deeplab import EposSparseOutput, confident_index, foreground_index
 from epos_lightning.model.metrics import object_iou_counts
+from epos_lightning.model.outputs import EposSparseOutput, confident_index, foreground_index
 from epos_lightning.utils import check_intrinsics, check_shape
 
 # Elements of one (correspondences x symmetries x 3) block of the symmetric re-projection; bounds its memory.

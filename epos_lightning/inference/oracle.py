@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from epos_lightning.model.deeplab import EposSparseOutput, foreground_index
+from epos_lightning.model.outputs import EposSparseOutput, foreground_index
 
 
 def oracle_output(obj_label: torch.Tensor, frag_label: torch.Tensor, frag_coords: torch.Tensor, num_objects: int,

@@ -14,9 +14,9 @@ import torch
 import torch.nn.functional as F
 from kornia.color import hsv_to_rgb
 
-from epos_lightning.model.deeplab import EposSparseOutput
 from epos_lightning.model.loss import IGNORE_LABEL
 from epos_lightning.model.metrics import PixelMetrics
+from epos_lightning.model.outputs import EposSparseOutput
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 

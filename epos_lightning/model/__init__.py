@@ -5,18 +5,11 @@ only where needed (GT object at foreground pixels; objects above tau_a), so memo
 of objects; ``EposNet.forward`` gives the full dense output.
 """
 
-from epos_lightning.model.deeplab import (
-    BACKBONES,
-    BackboneName,
-    EposNet,
-    EposOutput,
-    EposSparseOutput,
-    confident_index,
-    foreground_index,
-    gather_dense,
-)
+from epos_lightning.model.backbones import BACKBONES, BackboneName
+from epos_lightning.model.deeplab import EposNet
 from epos_lightning.model.loss import IGNORE_LABEL, EposLossTerms, epos_loss
 from epos_lightning.model.metrics import PixelMetrics, object_iou_counts, pixel_metrics
+from epos_lightning.model.outputs import EposOutput, EposSparseOutput, confident_index, foreground_index, gather_dense
 
 __all__ = [
     "BACKBONES",

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from epos_lightning.model.deeplab import EposSparseOutput
+from epos_lightning.model.outputs import EposSparseOutput
 from epos_lightning.utils import check_shape
 
 IGNORE_LABEL = 255

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from epos_lightning.model.deeplab import EposSparseOutput
+from epos_lightning.model.outputs import EposSparseOutput
 
 
 @dataclass

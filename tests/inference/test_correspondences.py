@@ -5,7 +5,7 @@ import math
 import torch
 
 from epos_lightning.inference import establish_correspondences, group_problems
-from epos_lightning.model.deeplab import EposSparseOutput
+from epos_lightning.model.outputs import EposSparseOutput
 
 
 def _output():

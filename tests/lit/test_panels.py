@@ -7,8 +7,8 @@ import torch
 
 from epos_lightning.lit.panels import colorize_labels, epos_panels, heat_map, label_palette
 from epos_lightning.model import pixel_metrics
-from epos_lightning.model.deeplab import EposSparseOutput
 from epos_lightning.model.loss import IGNORE_LABEL
+from epos_lightning.model.outputs import EposSparseOutput
 
 
 def test_palette_black_background_and_distinct_colours():
