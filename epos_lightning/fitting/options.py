@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
@@ -137,6 +138,17 @@ class FitOptions:
     @property
     def p3p_torch_dtype(self) -> torch.dtype | None:
         return None if self.p3p_dtype is None else getattr(torch, self.p3p_dtype)
+
+    @classmethod
+    def coerce(cls, value: FitOptions | Mapping | None, where: str = "fit") -> FitOptions:
+        """``value`` itself, or the defaults with the fields of a mapping (None: the defaults); an unknown field is a
+        ``ValueError`` that names ``where`` and lists the known ones."""
+        if isinstance(value, FitOptions):
+            return value
+        try:
+            return cls().replace(**dict(value or {}))
+        except TypeError as e:
+            raise ValueError(f"{where}: {e}") from None
 
     def replace(self, **changes) -> FitOptions:
         """A copy with ``changes``; an unknown name is a ``TypeError`` that lists the known ones."""

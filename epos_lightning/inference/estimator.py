@@ -91,10 +91,7 @@ class PoseEstimator:
         self.stride, self.tau_a, self.tau_b = stride, tau_a, tau_b
         self.min_correspondences, self.max_correspondences = min_correspondences, max_correspondences
         self.use_regression = use_regression
-        try:
-            self.fit = fit if isinstance(fit, FitOptions) else FitOptions().replace(**dict(fit or {}))
-        except TypeError as e:
-            raise ValueError(f"fit: {e}") from None
+        self.fit = FitOptions.coerce(fit)
 
     @classmethod
     def for_module(cls, module, net: torch.nn.Module | None = None) -> PoseEstimator:

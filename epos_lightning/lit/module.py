@@ -174,10 +174,7 @@ class EposModule(LightningModule):
             raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps!r}")
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps: expected a non-negative integer, got {warmup_steps!r}")
-        try:
-            self.fit_settings = fit if isinstance(fit, FitOptions) else FitOptions().replace(**dict(fit or {}))
-        except TypeError as e:
-            raise ValueError(f"fit: {e}") from None
+        self.fit_settings = FitOptions.coerce(fit)
         self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
         # The checkpoint keeps {class_path, init_args} (what LightningCLI records already), never pickled code.
         for key, spec in (("optimizer", optimizer_spec), ("lr_scheduler", scheduler_spec)):
