@@ -5,7 +5,8 @@
 # draws the paper's 400 hypotheses per instance and, where the best pose so far explains few correspondences, up to
 # 1200 more (fit_poses' adaptive extra_iterations): at this stage of training few correspondences are correct, and
 # scripts/fitter_study.py measured AR 4.2 -> 7.8 on a 20-minute checkpoint from 400 to 1600 fixed iterations
-# (README, "The fitter's side").
+# (README, "The fitter's side"). The scenes follow from the objects and the camera: each object is placed where its
+# diameter spans 20-50 % of the image height (data.object_size; the test set: 20-40 %), not at fixed distances.
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -56,6 +57,6 @@ data:
   train_samples: 4000
   val_samples: 16
   objects_per_image: [3, 6]
-  distance_mm: [250.0, 600.0]
+  object_size: [0.2, 0.5]
   batch_size: 4
   num_workers: 2

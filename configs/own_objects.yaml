@@ -3,8 +3,9 @@
 #   epos objects prepare my_meshes --out my_objects --units mm
 #   epos fit -c configs/own_objects.yaml --data.objects my_objects --data.backgrounds_dir my_photos
 # data.objects is yours to give (a folder written by `epos objects prepare`); data.backgrounds_dir is optional.
-# Set data.distance_mm to the camera distances your images will show the objects at, and data.image_width/height
-# to the aspect ratio of your camera (images are resized to this size, never cropped).
+# Each object is placed where its diameter spans 20-50 % of the shorter image side (data.object_size); set
+# data.distance_mm to the camera distances your images will show the objects at, if you know them, and
+# data.image_width/height to the aspect ratio of your camera (images are resized to this size, never cropped).
 # MobileNetV3-Large DeepLabv3+ with Adam, n = 64 fragments (the paper's), 640x480: meant for one GPU; on a CPU use
 # smaller images (e.g. --data.image_width 320 --data.image_height 240) and --data.num_fragments 16.
 seed_everything: 0
@@ -51,6 +52,7 @@ data:
   train_samples: 100000
   val_samples: 32
   objects_per_image: [1, 4]
-  distance_mm: [300.0, 1000.0]
+  distance_mm: null
+  object_size: [0.2, 0.5]
   batch_size: 8
   num_workers: 4

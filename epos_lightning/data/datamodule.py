@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader
 
 from epos_lightning.data.augment import PhotometricAugmentation
 from epos_lightning.data.datasets import BopScenes, ImageFolder, SceneGroupedSampler, SyntheticScenes
-from epos_lightning.data.scenes import PhotoBackgrounds
+from epos_lightning.data.scenes import OBJECT_SIZE, PhotoBackgrounds, check_placement
 from epos_lightning.model.deeplab import LABEL_STRIDE
 from epos_lightning.objects.fragments import Fragments, load_or_compute_fragments
 from epos_lightning.objects.model import ObjectModel, load_models
@@ -43,7 +43,10 @@ class EposDataModule(L.LightningDataModule):
         train_source: ``"synthetic"`` or a BOP dataset folder; train_split: its split.
         val_source: ``"synthetic"``, a BOP dataset folder, or None for no validation; val_split: its split.
         train_samples: synthetic images per epoch; val_samples: synthetic validation images (or a cap on BOP ones).
-        objects_per_image, distance_mm: synthetic scene ranges.
+        objects_per_image: (min, max) instances per synthetic scene.
+        distance_mm: (min, max) camera distances of the synthetic instances (mm), e.g. those of the images the
+            network is for; None (default): each object at the distances where its diameter spans ``object_size``
+            (min, max) of the image's shorter side, so the scenes follow from the objects and the camera.
         train_crop: [width, height] of the synthetic training images: windows around the objects of scenes rendered
             at image_width x image_height, ``crops_per_image`` per scene (see ``SyntheticScenes``); validation and
             prediction see whole frames. A side longer than the frame's is the frame's; None: whole frames.
@@ -63,7 +66,8 @@ class EposDataModule(L.LightningDataModule):
                  train_source: str = "synthetic", train_split: str = "train_pbr",
                  val_source: str | None = "synthetic", val_split: str = "test",
                  train_samples: int = 1000, val_samples: int = 20, objects_per_image: tuple[int, int] = (1, 5),
-                 distance_mm: tuple[float, float] = (400.0, 1200.0), batch_size: int = 4, num_workers: int = 2,
+                 distance_mm: tuple[float, float] | None = None, object_size: tuple[float, float] = OBJECT_SIZE,
+                 batch_size: int = 4, num_workers: int = 2,
                  persistent_workers: bool = True, augment: bool = True, brightness: float = 0.3,
                  contrast: float = 0.3, saturation: float = 0.3, hue: float = 0.05, noise_std: float = 0.03,
                  max_blur_sigma: float = 1.5, use_masks_visib: bool = False, max_instances: int = 16,
@@ -99,7 +103,10 @@ class EposDataModule(L.LightningDataModule):
         self.train_source, self.train_split = train_source, train_split
         self.val_source, self.val_split = val_source, val_split
         self.train_samples, self.val_samples = train_samples, val_samples
-        self.objects_per_image, self.distance_mm = tuple(objects_per_image), tuple(distance_mm)
+        distance_mm = None if distance_mm is None else tuple(float(v) for v in distance_mm)
+        object_size = tuple(float(v) for v in object_size)
+        check_placement(distance_mm, object_size, "data.")
+        self.objects_per_image, self.distance_mm, self.object_size = tuple(objects_per_image), distance_mm, object_size
         self.batch_size, self.num_workers = batch_size, num_workers
         self.persistent_workers = persistent_workers and num_workers > 0
         self.use_masks_visib, self.max_instances = use_masks_visib, max_instances
@@ -193,6 +200,7 @@ class EposDataModule(L.LightningDataModule):
         if source == "synthetic":
             return SyntheticScenes(self.models, self.fragments, num_samples=samples,
                                    objects_per_image=self.objects_per_image, distance_mm=self.distance_mm,
+                                   object_size=self.object_size,
                                    seed=seed, backgrounds=self.backgrounds, crop=crop,
                                    crops_per_image=crops_per_image, **common)
         ds = BopScenes(source, self.models, self.fragments, split=split, use_masks_visib=self.use_masks_visib,

@@ -33,7 +33,7 @@ from torch.utils.data import Dataset, Sampler
 
 from epos_lightning.bop import io
 from epos_lightning.bop.dataset import BopDataset, ImageKey
-from epos_lightning.data.scenes import PhotoBackgrounds
+from epos_lightning.data.scenes import OBJECT_SIZE, PhotoBackgrounds, check_placement
 from epos_lightning.data.synthesize import render_scene
 from epos_lightning.objects.fragments import Fragments
 from epos_lightning.objects.model import ObjectModel
@@ -111,7 +111,9 @@ class SyntheticScenes(_GTDataset):
 
     Args:
         objects_per_image: (min, max) number of instances per image.
-        distance_mm: (min, max) camera distance of the object origins.
+        distance_mm: (min, max) camera distance of the object origins; None: each object at the distances where its
+            diameter spans ``object_size`` (min, max) of the image's shorter side
+            (:func:`~epos_lightning.data.scenes.distance_range`).
         focal_px: focal length; default: 572.4 px scaled to the width.
         backgrounds: photos behind the objects (:class:`PhotoBackgrounds`); None for procedural backgrounds.
         crop: (width, height) of training windows: each scene is rendered whole (``width`` x ``height``) and
@@ -125,10 +127,10 @@ class SyntheticScenes(_GTDataset):
 
     def __init__(self, models: list[ObjectModel], fragments: list[Fragments], num_samples: int = 1000,
                  width: int = 640, height: int = 480, stride: int = 4, objects_per_image: tuple[int, int] = (1, 5),
-                 distance_mm: tuple[float, float] = (400.0, 1200.0), focal_px: float | None = None, seed: int = 0,
+                 distance_mm: tuple[float, float] | None = None, focal_px: float | None = None, seed: int = 0,
                  max_instances: int = 16, min_visib_fract: float = 0.1, repeat_objects: bool = False,
                  backgrounds: PhotoBackgrounds | None = None, crop: tuple[int, int] | None = None,
-                 crops_per_image: int = 1):
+                 crops_per_image: int = 1, object_size: tuple[float, float] = OBJECT_SIZE):
         super().__init__(models, fragments, width, height, stride, max_instances, min_visib_fract)
         if crop is not None:
             crop = (int(crop[0]), int(crop[1]))
@@ -143,7 +145,9 @@ class SyntheticScenes(_GTDataset):
             raise ValueError(f"objects_per_image: need 1 <= min <= max <= max_instances, got {objects_per_image}")
         self.num_samples = int(num_samples)
         self.objects_per_image = objects_per_image
-        self.distance_mm = distance_mm
+        check_placement(distance_mm, object_size)
+        self.distance_mm, self.object_size = distance_mm, tuple(object_size)
+        self.diameters = [float(m.diameter) for m in models]
         self.K = default_intrinsics(width, height, focal_px)  # of the whole frame
         self.seed = int(seed)
         self.repeat_objects = repeat_objects
@@ -167,7 +171,7 @@ class SyntheticScenes(_GTDataset):
         rng = np.random.default_rng([self.seed, k])
         n = int(rng.integers(self.objects_per_image[0], self.objects_per_image[1] + 1))
         scene = render_scene(self.renderer, rng, self.K, self.width, self.height, n, self.distance_mm,
-                             self.repeat_objects, self.backgrounds)
+                             self.repeat_objects, self.backgrounds, self.diameters, self.object_size)
         return self._sample(scene.rgb, self.K, scene.instances, im_id=k, depth_mm=scene.depth_mm)
 
     def window(self, sample: dict[str, torch.Tensor], rng: np.random.Generator) -> dict[str, torch.Tensor]:

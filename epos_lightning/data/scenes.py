@@ -2,7 +2,10 @@
 
 Shared by the on-the-fly training data (:mod:`epos_lightning.data.datasets`) and the BOP dataset writer
 (:mod:`epos_lightning.data.synthesize`). Everything is drawn from a numpy ``Generator`` so a scene is a pure
-function of its seed. The default backgrounds are procedural (no photo sets are available offline): a colour
+function of its seed. Unless camera distances are given, each instance's distance follows from its object's
+diameter and the camera: it is drawn so that the diameter spans a chosen share of the image's shorter side
+(:func:`distance_range`), so objects of any size appear at the sizes a network of fixed receptive field sees.
+The default backgrounds are procedural (no photo sets are available offline): a colour
 gradient, low-frequency colour noise, random rectangles and disks, and fine grain, blended at random strengths.
 :class:`PhotoBackgrounds` uses a folder of the user's own photos instead: a random crop of a random photo (the
 output's aspect ratio, 40-100 % of the largest such crop, randomly mirrored), resized with antialiasing.
@@ -24,21 +27,57 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+#: The default apparent size of a synthetic instance: its object's diameter over the image's shorter side.
+OBJECT_SIZE = (0.2, 0.5)
+
+
+def check_placement(distance_mm: tuple[float, float] | None, object_size: tuple[float, float],
+                    prefix: str = "") -> None:
+    """Raise ValueError unless ``distance_mm`` is None or finite 0 < min <= max, and ``object_size`` is
+    0 < min <= max (shares of the image's shorter side); ``prefix`` goes before the argument names."""
+    if distance_mm is not None and not (len(distance_mm) == 2 and 0 < distance_mm[0] <= distance_mm[1] < np.inf):
+        raise ValueError(f"{prefix}distance_mm: need None or [min, max] with 0 < min <= max (mm), got {distance_mm}")
+    if not (len(object_size) == 2 and 0 < object_size[0] <= object_size[1] < np.inf):
+        raise ValueError(f"{prefix}object_size: need [min, max] with 0 < min <= max (diameter over the shorter "
+                         f"image side), got {object_size}")
+
+
+def distance_range(diameter_mm: float, K: np.ndarray, width: int, height: int,
+                   object_size: tuple[float, float] = OBJECT_SIZE) -> tuple[float, float]:
+    """The camera distances (mm) at which an object of ``diameter_mm`` spans ``object_size[1]`` (nearest) to
+    ``object_size[0]`` (farthest) of the image's shorter side, with the focal length along that side."""
+    check_placement(None, object_size)
+    if not 0 < diameter_mm < np.inf:
+        raise ValueError(f"diameter_mm: expected a positive finite diameter, got {diameter_mm!r}")
+    f = float(K[1, 1] if height <= width else K[0, 0])
+    side = float(min(width, height))
+    return f * diameter_mm / (object_size[1] * side), f * diameter_mm / (object_size[0] * side)
+
+
 def sample_instances(rng: np.random.Generator, num_objects: int, K: np.ndarray, width: int, height: int,
-                     num_instances: int, distance_mm: tuple[float, float] = (400.0, 1200.0),
-                     margin: float = 0.05, repeat_objects: bool = False) -> list[Instance]:
-    """Random instances whose origins project inside the image (with a relative ``margin``) at depths drawn from
-    ``distance_mm``; objects are distinct unless ``repeat_objects`` (or more instances than objects are asked)."""
+                     num_instances: int, distance_mm: tuple[float, float] | None = (400.0, 1200.0),
+                     margin: float = 0.05, repeat_objects: bool = False, diameters: list[float] | None = None,
+                     object_size: tuple[float, float] = OBJECT_SIZE) -> list[Instance]:
+    """Random instances whose origins project inside the image (with a relative ``margin``) at depths drawn
+    uniformly from ``distance_mm``, or, when that is None, from each object's :func:`distance_range` (its
+    ``diameters`` and ``object_size``); objects are distinct unless ``repeat_objects`` (or more instances than
+    objects are asked)."""
     if num_objects < 1:
         raise ValueError("num_objects: need at least one object")
-    if not 0 < distance_mm[0] <= distance_mm[1]:
-        raise ValueError(f"distance_mm: need 0 < min <= max, got {distance_mm}")
+    check_placement(distance_mm, object_size)
+    if distance_mm is None:
+        if diameters is None or len(diameters) != num_objects:
+            raise ValueError(f"diameters: need one per object ({num_objects}) when distance_mm is None, got "
+                             f"{None if diameters is None else len(diameters)}")
+        ranges = [distance_range(d, K, width, height, object_size) for d in diameters]
+    else:
+        ranges = [tuple(distance_mm)] * num_objects
     replace = repeat_objects or num_instances > num_objects
     objs = rng.choice(num_objects, size=num_instances, replace=replace)
     Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
     out = []
     for obj in objs:
-        z = rng.uniform(*distance_mm)
+        z = rng.uniform(*ranges[obj])
         u = rng.uniform(margin * width, (1 - margin) * width)
         v = rng.uniform(margin * height, (1 - margin) * height)
         t = z * (Kinv @ np.array([u, v, 1.0]))

@@ -16,7 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from epos_lightning.bop import io
-from epos_lightning.data.scenes import PhotoBackgrounds, procedural_background, random_lighting, sample_instances
+from epos_lightning.data.scenes import (
+    OBJECT_SIZE,
+    PhotoBackgrounds,
+    check_placement,
+    procedural_background,
+    random_lighting,
+    sample_instances,
+)
 from epos_lightning.objects.model import ObjectModel, save_models
 from epos_lightning.render.gt_maps import render_alone_on_large_canvas
 from epos_lightning.render.renderer import Instance, Renderer
@@ -26,9 +33,10 @@ from epos_lightning.utils import atomic_dir, read_json, settings_digest, write_j
 MIN_VISIB_TARGET = 0.1
 
 #: The demo's test set (``make demo``, ``scripts/learning_curve.py``): 20 images of 3 to 5 objects (repeats
-#: allowed), mutual occlusion, 640x480, Kinect-like K.
+#: allowed), mutual occlusion, 640x480, Kinect-like K, each object at distances where its diameter spans 20-40 % of
+#: the image height (the procedural objects, about 100 mm across: 300-600 mm).
 DEMO_TEST_SET = dict(num_scenes=4, images_per_scene=5, instances_per_image=(3, 5), width=640, height=480,
-                     distance_mm=(300.0, 600.0), seed=20261212)
+                     distance_mm=None, object_size=(0.2, 0.4), seed=20261212)
 
 
 @dataclass
@@ -42,12 +50,13 @@ class SceneImage:
 
 
 def render_scene(renderer: Renderer, rng: np.random.Generator, K: np.ndarray, width: int, height: int,
-                 num_instances: int, distance_mm: tuple[float, float] = (400.0, 1200.0),
-                 repeat_objects: bool = False, backgrounds: PhotoBackgrounds | None = None) -> SceneImage:
-    """Draw and render one random scene (poses, light, background: a photo crop from ``backgrounds``, else a
-    procedural one)."""
+                 num_instances: int, distance_mm: tuple[float, float] | None = (400.0, 1200.0),
+                 repeat_objects: bool = False, backgrounds: PhotoBackgrounds | None = None,
+                 diameters: list[float] | None = None, object_size: tuple[float, float] = OBJECT_SIZE) -> SceneImage:
+    """Draw and render one random scene (poses as :func:`~epos_lightning.data.scenes.sample_instances` draws
+    them, light, background: a photo crop from ``backgrounds``, else a procedural one)."""
     instances = sample_instances(rng, len(renderer.meshes), K, width, height, num_instances, distance_mm,
-                                 repeat_objects=repeat_objects)
+                                 repeat_objects=repeat_objects, diameters=diameters, object_size=object_size)
     out = renderer.render(K, instances, width, height, rgb=True, lighting=random_lighting(rng))
     bg = (procedural_background if backgrounds is None else backgrounds)(rng, height, width)
     rgb = np.where((out.instance >= 0)[..., None], out.rgb, bg)
@@ -82,9 +91,14 @@ def gt_info_and_masks(renderer: Renderer, K: np.ndarray, width: int, height: int
 def write_bop_dataset(out_dir: str | Path, models: list[ObjectModel], num_scenes: int = 2,
                       images_per_scene: int = 5, instances_per_image: tuple[int, int] = (3, 6),
                       width: int = 640, height: int = 480, K: np.ndarray | None = None,
-                      distance_mm: tuple[float, float] = (400.0, 1200.0), split: str = "test",
-                      depth_scale: float = 0.1, seed: int = 0, repeat_objects: bool = True) -> Path:
+                      distance_mm: tuple[float, float] | None = None, split: str = "test",
+                      depth_scale: float = 0.1, seed: int = 0, repeat_objects: bool = True,
+                      object_size: tuple[float, float] = OBJECT_SIZE) -> Path:
     """Render a BOP-format dataset of random multi-object scenes with mutual occlusion; returns ``out_dir``.
+
+    The objects are at camera distances drawn from ``distance_mm``, or, when that is None, from the distances at
+    which each object's diameter spans ``object_size`` of the image's shorter side
+    (:func:`~epos_lightning.data.scenes.distance_range`).
 
     The arguments are checked before anything is rendered, and the dataset is written into a temporary folder
     that becomes ``out_dir`` when complete (an earlier dataset there is replaced then; a non-empty folder that is
@@ -97,8 +111,7 @@ def write_bop_dataset(out_dir: str | Path, models: list[ObjectModel], num_scenes
             raise ValueError(f"{name}: expected a positive integer, got {value!r}")
     if not 1 <= instances_per_image[0] <= instances_per_image[1]:
         raise ValueError(f"instances_per_image: need 1 <= min <= max, got {instances_per_image}")
-    if not 0 < distance_mm[0] <= distance_mm[1] < float("inf"):
-        raise ValueError(f"distance_mm: need 0 < min <= max (mm), got {distance_mm}")
+    check_placement(distance_mm, object_size)
     if not depth_scale > 0:
         raise ValueError(f"depth_scale: expected a positive number, got {depth_scale!r}")
     if not models:
@@ -108,17 +121,18 @@ def write_bop_dataset(out_dir: str | Path, models: list[ObjectModel], num_scenes
     K = io.check_K(np.asarray(K, dtype=np.float64), "K")
     with atomic_dir(out_dir, replaceable=lambda p: (p / "camera.json").is_file()) as tmp:
         _write_scenes(tmp, models, num_scenes, images_per_scene, instances_per_image, width, height, K,
-                      distance_mm, split, depth_scale, seed, repeat_objects)
+                      distance_mm, object_size, split, depth_scale, seed, repeat_objects)
     return out_dir
 
 
 def _write_scenes(out_dir: Path, models, num_scenes, images_per_scene, instances_per_image, width, height, K,
-                  distance_mm, split, depth_scale, seed, repeat_objects) -> None:
+                  distance_mm, object_size, split, depth_scale, seed, repeat_objects) -> None:
     save_models(out_dir / "models", models)
     save_models(out_dir / "models_eval", models)
     io.write_camera(out_dir / "camera.json", K, width, height, depth_scale)
     renderer = Renderer([m.mesh for m in models])
     obj_ids = [m.obj_id for m in models]
+    diameters = [m.diameter for m in models]
     targets = []
     try:
         for scene_id in range(1, num_scenes + 1):
@@ -127,7 +141,8 @@ def _write_scenes(out_dir: Path, models, num_scenes, images_per_scene, instances
             for im_id in range(images_per_scene):
                 rng = np.random.default_rng([seed, scene_id, im_id])
                 n = int(rng.integers(instances_per_image[0], instances_per_image[1] + 1))
-                scene = render_scene(renderer, rng, K, width, height, n, distance_mm, repeat_objects)
+                scene = render_scene(renderer, rng, K, width, height, n, distance_mm, repeat_objects,
+                                     diameters=diameters, object_size=object_size)
                 info, masks, masks_visib = gt_info_and_masks(renderer, K, width, height, scene)
                 io.write_image(sdir / "rgb" / f"{im_id:06d}.png", scene.rgb)
                 io.write_depth(sdir / "depth" / f"{im_id:06d}.png", scene.depth_mm, depth_scale)

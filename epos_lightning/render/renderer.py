@@ -78,17 +78,23 @@ class Renderer:
 
     Args:
         meshes: one trimesh per contiguous object index.
-        znear_mm, zfar_mm: clipping planes; depth precision is best with ``znear`` as large as the scenes allow.
+        znear_mm, zfar_mm: clipping planes; None (default): each render's own, just around the depths its
+            instances span (their centres' depths -/+ the radius of their mesh about its origin), so objects of any
+            size at any distance are drawn, at the best depth precision (it is best with ``znear`` as large as the
+            scene allows). Geometry nearer than 1/200 of the farthest point is clipped.
     """
 
-    def __init__(self, meshes: list[trimesh.Trimesh], znear_mm: float = 50.0, zfar_mm: float = 10000.0):
+    def __init__(self, meshes: list[trimesh.Trimesh], znear_mm: float | None = None, zfar_mm: float | None = None):
         if not meshes:
             raise ValueError("meshes: at least one mesh is needed")
-        if not 0 < znear_mm < zfar_mm:
+        if (znear_mm is None) != (zfar_mm is None):
+            raise ValueError(f"znear_mm, zfar_mm: give both or neither, got {znear_mm}, {zfar_mm}")
+        if znear_mm is not None and not 0 < znear_mm < zfar_mm:
             raise ValueError(f"znear_mm, zfar_mm: need 0 < znear < zfar, got {znear_mm}, {zfar_mm}")
         self.meshes = list(meshes)
-        self.znear_mm = float(znear_mm)
-        self.zfar_mm = float(zfar_mm)
+        self.znear_mm = None if znear_mm is None else float(znear_mm)
+        self.zfar_mm = None if zfar_mm is None else float(zfar_mm)
+        self.radii = [float(np.linalg.norm(np.asarray(m.vertices, dtype=np.float64), axis=1).max()) for m in meshes]
         self._contexts: dict[tuple[int, int], _Context] = {}
         self._pid: int | None = None
 
@@ -136,10 +142,7 @@ class Renderer:
         ctx = self._context(width, height)
         pr = ctx.pyrender
         scene = pr.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=(0.0, 0.0, 0.0))
-        cam = pr.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5,
-                                  znear=self.znear_mm, zfar=self.zfar_mm)
-        scene.add(cam, pose=np.eye(4))
-        seg = {}
+        seg, near, far = {}, np.inf, 0.0
         for k, inst in enumerate(instances):
             if not 0 <= inst.obj_index < len(ctx.meshes):
                 raise ValueError(f"instances[{k}].obj_index: {inst.obj_index} is not in 0..{len(ctx.meshes) - 1}")
@@ -152,6 +155,17 @@ class Renderer:
                 raise ValueError(f"instances[{k}].t_m2c: the object is behind the camera (z = {pose[2, 3]} mm)")
             node = scene.add(ctx.meshes[inst.obj_index], pose=_CV_TO_GL @ pose)
             seg[node] = ((k + 1) % 256, (k + 1) // 256, 0)
+            r = self.radii[inst.obj_index]
+            near, far = min(near, pose[2, 3] - r), max(far, pose[2, 3] + r)
+        if self.znear_mm is not None:
+            near, far = self.znear_mm, self.zfar_mm
+        elif not instances:
+            near, far = 1.0, 2.0
+        else:  # a margin around the instances' depth span
+            far = 1.01 * far
+            near = max(0.99 * near, far / 200.0)  # the ratio of the former fixed 50/10000 mm
+        cam = pr.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=near, zfar=far)
+        scene.add(cam, pose=np.eye(4))
         color, depth = ctx.renderer.render(scene, flags=pr.RenderFlags.SEG, seg_node_map=seg)
         ids = color[..., 0].astype(np.int32) + 256 * color[..., 1].astype(np.int32) - 1
         depth = np.ascontiguousarray(depth, dtype=np.float32)

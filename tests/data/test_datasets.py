@@ -10,7 +10,9 @@ import torch
 from epos_lightning.data.augment import PhotometricAugmentation
 from epos_lightning.data.datamodule import EposDataModule
 from epos_lightning.data.datasets import BopScenes, SyntheticScenes
+from epos_lightning.data.scenes import distance_range, sample_instances
 from epos_lightning.objects import furthest_point_fragments
+from epos_lightning.objects.model import ObjectModel
 from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.render import Instance, render_gt_maps
 
@@ -21,6 +23,54 @@ pytestmark = pytest.mark.render
 def objects():
     models = procedural_objects()
     return models, [furthest_point_fragments(m.vertices, 16) for m in models]
+
+
+def _scaled(models, s: float):
+    """The objects scaled by ``s`` (meshes copied; diameters recomputed)."""
+    return [ObjectModel(m.obj_id, m.mesh.copy().apply_scale(s), name=m.name) for m in models]
+
+
+def test_distance_range_is_where_the_diameter_spans_the_object_size():
+    K = np.array([[500.0, 0.0, 319.5], [0.0, 480.0, 239.5], [0.0, 0.0, 1.0]])
+    near, far = distance_range(100.0, K, 640, 480, (0.2, 0.5))  # the height is the shorter side: fy
+    assert np.isclose(480.0 * 100.0 / near, 0.5 * 480) and np.isclose(480.0 * 100.0 / far, 0.2 * 480)
+    near_t, _ = distance_range(100.0, K, 480, 640, (0.2, 0.5))  # portrait: the width is the shorter side: fx
+    assert np.isclose(500.0 * 100.0 / near_t, 0.5 * 480)
+    rng = np.random.default_rng(0)
+    insts = sample_instances(rng, 2, K, 640, 480, 400, None, diameters=[10.0, 1000.0], object_size=(0.2, 0.5))
+    for obj, d in ((0, 10.0), (1, 1000.0)):
+        share = np.array([480.0 * d / i.t_m2c[2] / 480 for i in insts if i.obj_index == obj])
+        assert len(share) > 100 and share.min() >= 0.2 - 1e-9 and share.max() <= 0.5 + 1e-9
+        assert share.min() < 0.22 and share.max() > 0.47  # the whole range is drawn
+    with pytest.raises(ValueError, match="diameters"):
+        sample_instances(rng, 2, K, 640, 480, 3, None, diameters=[10.0])
+    with pytest.raises(ValueError, match="object_size"):
+        distance_range(100.0, K, 640, 480, (0.5, 0.2))
+    with pytest.raises(ValueError, match="data.object_size"):
+        EposDataModule(object_size=(0.0, 0.5))
+    with pytest.raises(ValueError, match="data.distance_mm"):
+        EposDataModule(distance_mm=(600.0, 300.0))
+
+
+def test_synthetic_scenes_follow_the_objects_size(objects):
+    """Without distance_mm, objects scaled by 1/20 or 20 are placed 1/20 or 20 times as far, which gives the same
+    image (a round trip through the placement, the renderer's clipping planes and the GT maps); the fixed distances
+    of before lost them (far too small, or cut by the far plane)."""
+    models, frags = objects
+    common = dict(num_samples=2, width=160, height=120, objects_per_image=(3, 4), seed=3)
+    ref = SyntheticScenes(models, frags, **common)[1]
+    assert (ref["obj_label"] > 0).float().mean() > 0.1
+    for s in (0.05, 20.0):
+        small_or_large = SyntheticScenes(_scaled(models, s), [type(f)(f.centers * s, f.sizes * s) for f in frags],
+                                         **common)[1]
+        same = (small_or_large["obj_label"] == ref["obj_label"]).float().mean()
+        assert same > 0.995, s
+        both = (ref["obj_label"] > 0) & (small_or_large["obj_label"] == ref["obj_label"])
+        frag_same = (small_or_large["frag_label"][both] == ref["frag_label"][both]).float().mean()
+        assert frag_same > 0.99, s
+        # fragment coordinates are relative to the fragment's size, so they do not scale
+        assert (small_or_large["frag_coords"][both] - ref["frag_coords"][both]).abs().median() < 1e-3
+        assert torch.allclose(small_or_large["gt_t"] / s, ref["gt_t"], rtol=1e-5)
 
 
 def test_synthetic_is_deterministic_and_follows_the_contract(objects):

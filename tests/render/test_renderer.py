@@ -48,7 +48,7 @@ def _inside_and_edge_distance(uv_tri: np.ndarray, px: np.ndarray) -> tuple[np.nd
 def triangle_case():
     rng = np.random.default_rng(3)
     tri = 1.6 * np.array([[-60.0, -40.0, 0.0], [55.0, -30.0, 5.0], [-10.0, 50.0, -8.0]])
-    renderer = Renderer([_two_sided_triangle(tri)], znear_mm=100.0)
+    renderer = Renderer([_two_sided_triangle(tri)])  # clipping planes from the instances
     cases = []
     for _ in range(4):
         R = _random_rotation(rng)
