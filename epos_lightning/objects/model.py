@@ -35,14 +35,13 @@ def unreadable_mesh(path: Path, error: Exception) -> ValueError:
     return ValueError(f"{path}: cannot read the mesh ({type(error).__name__}: {error})")
 
 
-def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
-    """Load a PLY/OBJ/STL/GLB mesh with trimesh and return it in millimetres.
-
-    The vertex order of the file is kept. Warns when the result looks like metres (diameter < 1 mm) or is absurdly
-    large (diameter > 10 m).
+def read_geometries(path: str | Path, units: str = "mm") -> list[trimesh.Trimesh]:
+    """The triangle meshes of a PLY/OBJ/STL/GLB file (one per geometry of a scene, scene-graph transforms applied;
+    point clouds and lines left out), in millimetres, each in the file's vertex order and with its visuals.
 
     Raises:
-        FileNotFoundError / ValueError: naming the file, when it is missing, unreadable or has no faces.
+        FileNotFoundError / ValueError: naming the file, when it is missing or unreadable, when it has no faces or
+            non-finite vertices; ValueError naming ``units`` when they are not mm, cm or m.
     """
     path = Path(path)
     if units not in UNIT_TO_MM:
@@ -50,17 +49,35 @@ def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: mesh file not found")
     try:
-        mesh = trimesh.load(path, force="mesh", process=False)
+        loaded = trimesh.load(path, process=False)
     except Exception as e:  # trimesh raises many different types for corrupt files
         raise unreadable_mesh(path, e) from e
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0:
-        raise ValueError(f"{path}: no mesh vertices found")
-    if len(mesh.faces) == 0:
-        raise ValueError(f"{path}: the mesh has no faces (a point cloud cannot be rendered)")
-    if not np.isfinite(mesh.vertices).all():
-        raise ValueError(f"{path}: the mesh has non-finite vertex coordinates")
-    if units != "mm":
-        mesh.apply_scale(UNIT_TO_MM[units])
+    found = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
+    meshes = [g for g in found if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if not meshes:
+        kinds = sorted({type(g).__name__ for g in found}) or ["nothing"]
+        raise ValueError(f"{path}: the file has no faces (found {', '.join(kinds)}; a point cloud or lines cannot "
+                         f"be rendered)")
+    for g in meshes:
+        if not np.isfinite(np.asarray(g.vertices)).all():
+            raise ValueError(f"{path}: the mesh has non-finite vertex coordinates")
+        if units != "mm":
+            g.apply_scale(UNIT_TO_MM[units])
+    return meshes
+
+
+def load_mesh(path: str | Path, units: str = "mm") -> trimesh.Trimesh:
+    """Load a PLY/OBJ/STL/GLB mesh with trimesh (:func:`read_geometries`, the geometries of a scene joined in their
+    order) and return it in millimetres.
+
+    The vertex order of the file is kept. Warns when the result looks like metres (diameter < 1 mm) or is absurdly
+    large (diameter > 10 m).
+
+    Raises:
+        FileNotFoundError / ValueError: naming the file, when it is missing, unreadable or has no faces.
+    """
+    parts = read_geometries(path, units)
+    mesh = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
     check_mesh_scale(mesh, str(path))
     return mesh
 

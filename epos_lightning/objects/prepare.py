@@ -40,8 +40,8 @@ from epos_lightning.objects.model import (
     load_models,
     mesh_diameter,
     model_filename,
+    read_geometries,
     save_models,
-    unreadable_mesh,
 )
 from epos_lightning.objects.symmetry import SymmetryReport, detect_symmetries
 from epos_lightning.utils import read_json, write_json_atomic
@@ -95,23 +95,6 @@ def fragment_cache_of(objects: str | Path) -> Path | None:
     if (folder / "models" / "models_info.json").is_file() and (folder / "objects.json").is_file():
         return folder / FRAGMENT_CACHE_SUBDIR
     return None
-
-
-def _geometries(path: Path) -> list[trimesh.Trimesh]:
-    try:
-        loaded = trimesh.load(path, process=False)
-    except Exception as e:  # trimesh raises many different types for corrupt files
-        raise unreadable_mesh(path, e) from e
-    if isinstance(loaded, trimesh.Scene):
-        geoms = loaded.dump()  # scene-graph transforms applied
-    else:
-        geoms = [loaded]
-    meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
-    if not meshes:
-        kinds = sorted({type(g).__name__ for g in geoms}) or ["nothing"]
-        raise ValueError(f"{path}: the file has no faces (found {', '.join(kinds)}; a point cloud or lines cannot "
-                         f"be rendered)")
-    return meshes
 
 
 def _colour_kind(mesh: trimesh.Trimesh) -> str | None:
@@ -178,28 +161,12 @@ def read_mesh_file(path: str | Path, units: str = "mm", max_hole_fraction: float
         ValueError: naming the file and what is wrong with it.
     """
     path = Path(path)
-    if units not in UNIT_TO_MM:
-        raise ValueError(f"units: expected one of {sorted(UNIT_TO_MM)}, got {units!r}")
-    geoms = _geometries(path)
-    faces = sum(len(g.faces) for g in geoms)
-    if faces == 0:
-        raise ValueError(f"{path}: the mesh has no faces (a point cloud cannot be rendered)")
-    scale = UNIT_TO_MM[units]
-    for g in geoms:
-        if not np.isfinite(np.asarray(g.vertices)).all():
-            raise ValueError(f"{path}: the mesh has non-finite vertex coordinates")
-    all_v = np.concatenate([np.asarray(g.vertices, dtype=np.float64) for g in geoms if len(g.faces)]) * scale
-    diameter = mesh_diameter(all_v)
+    geoms = read_geometries(path, units)
+    diameter = mesh_diameter(np.concatenate([np.asarray(g.vertices, dtype=np.float64) for g in geoms]))
     if diameter <= 0:
         raise ValueError(f"{path}: all vertices coincide (zero size)")
     max_edge = diameter / EDGE_DIVISOR
-    parts = []
-    for g in geoms:
-        if len(g.faces) == 0:
-            continue
-        g = g.copy()
-        g.apply_scale(scale)
-        parts.append(_with_vertex_colours(g, max_edge))
+    parts = [_with_vertex_colours(g, max_edge) for g in geoms]
     mesh = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
     mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=mesh.visual.vertex_colors, process=False)
     keep = mesh.area_faces > 0
