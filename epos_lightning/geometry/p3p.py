@@ -12,7 +12,10 @@ batched. Every real solution with positive depths is returned with a validity ma
 The algebra is written on structures of arrays: every scalar of a sample (a coordinate, a matrix entry) is one
 contiguous vector over the batch, so each step is one vectorised operation instead of a reduction or a strided
 gather over trailing size-3 dimensions (on CPU much faster than the same algebra on (*, 3, 3) tensors; the
-figures are in the README's fitter benchmark).
+figures are in the README's fitter benchmark). What treats the three points or coordinates alike (unit bearings,
+the degeneracy tests, the frames and the final pose) runs on the stacked (3, 3, n) tensors instead, one operation
+for all nine components, which keeps the number of dispatched operations per call down (it dominates for the
+small batches of the fitter's first chunks).
 """
 
 from __future__ import annotations
@@ -123,11 +126,22 @@ def _orthonormal_complement(z, tiny: float):
     return p, _vcross(z, p)
 
 
-def _frame(d1, d2, tiny: float):
-    """Right-handed orthonormal frame (e1, e2, e3) from two non-parallel vectors, e1 along d1."""
-    e1 = _vunit(d1, tiny)
-    e3 = _vunit(_vcross(d1, d2), tiny)
-    return e1, _vcross(e3, e1), e3
+def _norm(v: torch.Tensor, dim: int, keepdim: bool = True) -> torch.Tensor:
+    """Euclidean norm along a short leading dimension (``vector_norm`` reduces a strided dimension slowly on CPU)."""
+    return v.square().sum(dim, keepdim=keepdim).sqrt()
+
+
+def _stacked_frame(points: torch.Tensor, tiny: float) -> torch.Tensor:
+    """Right-handed orthonormal frames of point triples, e1 along p2 - p1, e3 normal to the triangle.
+
+    Shape:
+        - points: (3 points, 3 coordinates, *) -> (3 axes, 3 coordinates, *)
+    """
+    d = points[1:] - points[:1]
+    e1 = d[0] / _norm(d[0], 0).clamp_min(tiny)
+    e3 = torch.linalg.cross(d[0], d[1], dim=0)
+    e3 = e3 / _norm(e3, 0).clamp_min(tiny)
+    return torch.stack([e1, torch.linalg.cross(e3, e1, dim=0), e3])
 
 
 def _homogeneous_quadratic(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
@@ -231,25 +245,27 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
 
     # A sum is finite only if every term is (inf - inf is NaN): one test per sample instead of two reductions.
     finite = torch.isfinite(yb.sum((-2, -1)) + xb.sum((-2, -1)))
-    # (3 points, 3 coordinates, n samples): every scalar is a contiguous vector over the samples.
+    # (3 points, 3 coordinates, n samples): every scalar is a contiguous vector over the samples. What treats the
+    # three points or coordinates alike is one operation on the stacked tensor.
     eye = torch.eye(3, dtype=dtype, device=device).unsqueeze(-1)
-    yT = torch.where(finite, yb.permute(1, 2, 0), eye).contiguous()
+    yT = torch.where(finite, yb.permute(1, 2, 0), eye)
     xT = torch.where(finite, xb.permute(1, 2, 0), eye).contiguous()
-    y = [_vunit(tuple(yT[i]), tiny) for i in range(3)]
-    x = [tuple(xT[i]) for i in range(3)]
-    area = _vnorm(_vcross(_vsub(x[1], x[0]), _vsub(x[2], x[0])))
-    mean = tuple((x[0][c] + x[1][c] + x[2][c]) / 3 for c in range(3))
-    size = sum(_vdot(_vsub(x[i], mean), _vsub(x[i], mean)) for i in range(3))
-    ray_sep = torch.minimum(torch.minimum(_vnorm(_vcross(y[0], y[1])), _vnorm(_vcross(y[0], y[2]))),
-                            _vnorm(_vcross(y[1], y[2])))
+    yT = yT / _norm(yT, 1).clamp_min(tiny)
+    edges = xT[1:] - xT[:1]
+    area = _norm(torch.linalg.cross(edges[0], edges[1], dim=0), 0, keepdim=False)
+    size = (xT - xT.mean(0, keepdim=True)).square().sum((0, 1))
+    pairs = torch.linalg.cross(yT[[0, 0, 1]], yT[[1, 2, 2]], dim=1)
+    ray_sep = _norm(pairs, 1, keepdim=False).amin(0)
     nondegenerate = finite & (area > 1e3 * eps * size) & (size > 0) & (ray_sep > 1e-9)
     # Degenerate samples (collinear or coincident points, repeated rays, padding) would drive the algebra into
     # denormal numbers, which are very slow on CPU; solve a well-posed stand-in instead and mark it invalid.
-    x_ref = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
-    y_ref = [tuple(v / math.sqrt(sum(w * w for w in r)) for v in r)
-             for r in ((a + 0.1, b + 0.2, c + 3.0) for a, b, c in x_ref)]
-    x = [tuple(torch.where(nondegenerate, c, r) for c, r in zip(x[i], x_ref[i])) for i in range(3)]
-    y = [tuple(torch.where(nondegenerate, c, r) for c, r in zip(y[i], y_ref[i])) for i in range(3)]
+    x_ref = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=dtype, device=device)
+    y_ref = x_ref + torch.tensor([0.1, 0.2, 3.0], dtype=dtype, device=device)
+    y_ref = y_ref / torch.linalg.vector_norm(y_ref, dim=1, keepdim=True)
+    xT = torch.where(nondegenerate, xT, x_ref.unsqueeze(-1))
+    yT = torch.where(nondegenerate, yT, y_ref.unsqueeze(-1))
+    x = [tuple(v.unbind(0)) for v in xT.unbind(0)]
+    y = [tuple(v.unbind(0)) for v in yT.unbind(0)]
     x1, x2, x3 = x
     y1, y2, y3 = y
 
@@ -338,24 +354,19 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
         upd = good & torch.isfinite(d1 + d2 + d3)
         l1, l2, l3 = torch.where(upd, l1 - d1, l1), torch.where(upd, l2 - d2, l2), torch.where(upd, l3 - d3, l3)
 
-    root_scale = scale.sqrt().unsqueeze(-1)
-    lam = (l1 * root_scale, l2 * root_scale, l3 * root_scale)
-    ok = ok & nondegenerate.unsqueeze(-1)
-    for li in lam:
-        ok = ok & (li > 0) & torch.isfinite(li)
+    lam = torch.stack([l1, l2, l3]) * scale.sqrt().unsqueeze(-1)  # (3 points, n, 4)
+    ok = ok & nondegenerate.unsqueeze(-1) & ((lam > 0) & torch.isfinite(lam)).all(0)
 
     # Pose from the three camera-frame points: align two orthonormal frames, then the centroids.
-    Pc = [tuple(li * c.unsqueeze(-1) for c in yi) for li, yi in zip(lam, y)]  # 3 points of (n, 4) components
-    Fw = tuple(tuple(c.unsqueeze(-1) for c in e) for e in _frame(_vsub(x2, x1), _vsub(x3, x1), tiny))
-    Fc = _frame(_vsub(Pc[1], Pc[0]), _vsub(Pc[2], Pc[0]), tiny)
-    # R = Fc Fw^T: R[r][c] = sum_k Fc_k[r] Fw_k[c]
-    R = [[torch.addcmul(torch.addcmul(Fc[0][r] * Fw[0][c], Fc[1][r], Fw[1][c]), Fc[2][r], Fw[2][c])
-          for c in range(3)] for r in range(3)]
-    xm = tuple(m.unsqueeze(-1) for m in ((x1[c] + x2[c] + x3[c]) / 3 for c in range(3)))
-    t = [(Pc[0][r] + Pc[1][r] + Pc[2][r]) / 3 - (R[r][0] * xm[0] + R[r][1] * xm[1] + R[r][2] * xm[2])
-         for r in range(3)]
-    R = torch.stack([e for row in R for e in row], -1).view(-1, 4, 3, 3)
-    t = torch.stack(t, -1)
+    Pc = lam.unsqueeze(1) * yT.unsqueeze(-1)  # (3 points, 3 coordinates, n, 4)
+    Fw = _stacked_frame(xT.unsqueeze(-1), tiny)  # (3 axes, 3 coordinates, n, 1)
+    Fc = _stacked_frame(Pc, tiny)
+    # R = Fc Fw^T = sum_k Fc_k Fw_k^T: (3, 3, n, 4)
+    R = torch.addcmul(torch.addcmul(Fc[0].unsqueeze(1) * Fw[0].unsqueeze(0), Fc[1].unsqueeze(1), Fw[1].unsqueeze(0)),
+                      Fc[2].unsqueeze(1), Fw[2].unsqueeze(0))
+    t = Pc.mean(0) - (R * xT.mean(0).unsqueeze(-1)).sum(1)  # (3, n, 4)
+    R = R.permute(2, 3, 0, 1).reshape(-1, 4, 3, 3)
+    t = t.permute(1, 2, 0).contiguous()
     ok = ok & torch.isfinite(R.view(*ok.shape, 9).sum(-1) + t.sum(-1))
     R = torch.where(ok[..., None, None], R, torch.eye(3, dtype=dtype, device=device))
     t = torch.where(ok.unsqueeze(-1), t, torch.zeros_like(t))
