@@ -83,7 +83,7 @@ class FitOptions:
     split_by_instances: bool = True
     min_iterations: int = 0
     confidence: float | None = None
-    extra_iterations: int = 1200
+    extra_iterations: int = 3600
     extra_confidence: float = 0.9
     tau_t_px2: float = 100.0
     tau_d: float = 20.0
