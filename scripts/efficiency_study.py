@@ -50,6 +50,10 @@ VARIANTS: dict[str, list[str]] = {
     "no augmentation": ["--data.augment", "false"],
     "frozen stages 2": ["--model.frozen_stages", "2"],
     "efficientnet_lite1": ["--model.backbone", "efficientnet_lite1"],
+    "efficientnet_lite2": ["--model.backbone", "efficientnet_lite2"],
+    "output stride 8": ["--model.output_stride", "8"],
+    "input 256x192": ["--data.image_width", "256", "--data.image_height", "192"],
+    "input 384x288": ["--data.image_width", "384", "--data.image_height", "288"],
     "mobilenet_v3_large (no pretrained weights)": ["--model.backbone", "mobilenet_v3_large",
                                                    "--model.backbone_weights", "null"],
 }
