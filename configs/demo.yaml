@@ -5,8 +5,9 @@
 # draws the paper's 400 hypotheses per instance and, where the best pose so far explains few correspondences, up to
 # 3600 more (fit_poses' adaptive extra_iterations): at this stage of training few correspondences are correct, and
 # scripts/fitter_study.py measured AR 11.8 -> 14.2 on the 20-minute checkpoint of 2026-12-20 from up to 1200 to up
-# to 3600 more (README, "The fitter's side"). The scenes follow from the objects and the camera: each object is placed where its
-# diameter spans 20-50 % of the image height (data.object_size; the test set: 20-40 %), not at fixed distances.
+# to 3600 more (README, "The fitter's side"). The scenes follow from the objects and the camera: each object is
+# placed where its diameter spans 20-50 % of the image height (data.object_size; the test set: 20-40 %), not at
+# fixed distances.
 seed_everything: 0
 trainer:
   accelerator: cpu
