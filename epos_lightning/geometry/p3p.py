@@ -248,7 +248,7 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     # (3 points, 3 coordinates, n samples): every scalar is a contiguous vector over the samples. What treats the
     # three points or coordinates alike is one operation on the stacked tensor.
     eye = torch.eye(3, dtype=dtype, device=device).unsqueeze(-1)
-    yT = torch.where(finite, yb.permute(1, 2, 0), eye)
+    yT = torch.where(finite, yb.permute(1, 2, 0), eye).contiguous()
     xT = torch.where(finite, xb.permute(1, 2, 0), eye).contiguous()
     yT = yT / _norm(yT, 1).clamp_min(tiny)
     edges = xT[1:] - xT[:1]
@@ -261,7 +261,7 @@ def solve_p3p(bearings: torch.Tensor, points_3d: torch.Tensor, newton_steps: int
     # denormal numbers, which are very slow on CPU; solve a well-posed stand-in instead and mark it invalid.
     x_ref = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=dtype, device=device)
     y_ref = x_ref + torch.tensor([0.1, 0.2, 3.0], dtype=dtype, device=device)
-    y_ref = y_ref / torch.linalg.vector_norm(y_ref, dim=1, keepdim=True)
+    y_ref = y_ref / _norm(y_ref, 1)
     xT = torch.where(nondegenerate, xT, x_ref.unsqueeze(-1))
     yT = torch.where(nondegenerate, yT, y_ref.unsqueeze(-1))
     x = [tuple(v.unbind(0)) for v in xT.unbind(0)]
