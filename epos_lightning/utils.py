@@ -65,6 +65,18 @@ def check_intrinsics(K: torch.Tensor, name: str = "K") -> None:
         raise ValueError(f"{name}: last row must be (0, 0, 1), got {K[..., 2, :].tolist()}")
 
 
+@contextlib.contextmanager
+def full_precision() -> Iterator[None]:
+    """Mixed-precision autocast (CPU and CUDA) off inside, as a context manager or decorator.
+
+    The geometry (P3P, EPnP, the LM, reprojection and pose errors) needs float32 or better, and Lightning's
+    ``trainer.precision: bf16-mixed`` / ``16-mixed`` runs the validation, test and prediction steps, and with them
+    the fitter and the evaluation, under autocast, which would compute every matrix product in 16 bits.
+    """
+    with torch.autocast("cpu", enabled=False), torch.autocast("cuda", enabled=False):
+        yield
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

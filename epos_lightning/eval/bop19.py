@@ -28,6 +28,7 @@ from epos_lightning.eval.protocol import (
 )
 from epos_lightning.eval.scores import Bop19Scores, ImageRecord, score_records
 from epos_lightning.objects.model import MAX_SYM_DISC_STEP, ObjectModel, hull_vertices, symmetry_transformations
+from epos_lightning.utils import full_precision
 
 NOTE_VSD_NEEDS_DEPTH = ("VSD (and so AR) needs depth maps of the test images, which this dataset does not have; "
                         "only MSSD and MSPD were computed and AR is not reported")
@@ -134,6 +135,7 @@ class Bop19Evaluator:
             self._renderer.delete()
             self._renderer = None
 
+    @full_precision()  # Lightning's mixed precision runs validation steps under autocast
     def image_record(self, scene_id: int, im_id: int, targets: Mapping[int, int], gt_obj_ids, gt_R_m2c, gt_t_m2c,
                      gt_visib_fract, est_obj_ids, est_scores, est_R_m2c, est_t_m2c, K,
                      depth_mm: np.ndarray | None = None) -> ImageRecord:

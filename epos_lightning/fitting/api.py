@@ -30,8 +30,8 @@ The per-instance ``score`` is the quality q of the final pose over all pixels of
 well-supported instance above a poorly supported one.
 
 On CPU the scoring of many hypotheses against many correspondences runs in cache-sized blocks of problems
-(:mod:`.kernels`), and everything runs under ``torch.inference_mode`` (the result holds ordinary tensors). Every
-setting and its default is a field of :class:`~epos_lightning.fitting.FitOptions`.
+(:mod:`.kernels`), and everything runs under ``torch.inference_mode`` (the result holds ordinary tensors) with
+mixed-precision autocast off. Every setting and its default is a field of :class:`~epos_lightning.fitting.FitOptions`.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from epos_lightning.fitting.kernels import Problems, count_inlier_pixels, inlier
 from epos_lightning.fitting.options import FitOptions
 from epos_lightning.fitting.quality import compact_pixel_ids, pose_quality
 from epos_lightning.fitting.sampling import subset_problems
-from epos_lightning.utils import check_shape
+from epos_lightning.utils import check_shape, full_precision
 
 
 class PoseFitResult(NamedTuple):
@@ -72,11 +72,12 @@ class PoseFitResult(NamedTuple):
 
 
 def _in_inference_mode(fn):
-    """Run ``fn`` under ``torch.inference_mode`` (less dispatch overhead per op on CPU) and return its
-    tensors as ordinary ones (clones), which callers may modify in place."""
+    """Run ``fn`` under ``torch.inference_mode`` (less dispatch overhead per op on CPU) and in full precision (a
+    mixed-precision autocast of the caller does not reach the geometry), and return its tensors as ordinary ones
+    (clones), which callers may modify in place."""
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        with torch.inference_mode():
+        with torch.inference_mode(), full_precision():
             out = fn(*args, **kwargs)
         return type(out)(*(x.clone() for x in out))
     return run

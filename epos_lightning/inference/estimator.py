@@ -15,7 +15,7 @@ import torch
 from epos_lightning.fitting import FitOptions, fit_poses
 from epos_lightning.inference.correspondences import establish_correspondences, group_problems
 from epos_lightning.model.deeplab import EposNet
-from epos_lightning.utils import check_intrinsics, check_shape
+from epos_lightning.utils import check_intrinsics, check_shape, full_precision
 
 
 @dataclass
@@ -76,6 +76,9 @@ class PoseEstimator:
         use_regression: False uses fragment centres instead of the regressed points (ablation).
         fit: the fitter's settings (:class:`~epos_lightning.fitting.FitOptions`, or a dict of its fields;
             default: its defaults).
+
+    The network runs under the caller's mixed-precision autocast, if any (Lightning's ``bf16-mixed``); its outputs
+    are then cast to float32, and the correspondences and the fitting run with autocast off.
     """
 
     def __init__(self, net: EposNet, fragment_centers: torch.Tensor, fragment_sizes: torch.Tensor, stride: int = 4,
@@ -134,11 +137,13 @@ class PoseEstimator:
         try:
             _sync(device)
             t0 = time.perf_counter()
-            out = self.net.forward_infer(images, self.tau_a)
+            out = self.net.forward_infer(images, self.tau_a)  # under the caller's autocast, if any
             _sync(device)
             t1 = time.perf_counter()
-            corr = establish_correspondences(out, self.fragment_centers.to(device), self.fragment_sizes.to(device),
-                                             self.stride, self.tau_a, self.tau_b, self.use_regression)
+            with full_precision():
+                corr = establish_correspondences(out.float(), self.fragment_centers.to(device),
+                                                 self.fragment_sizes.to(device), self.stride, self.tau_a,
+                                                 self.tau_b, self.use_regression)
             counts = torch.zeros(B, m, dtype=torch.int64, device=device)
             counts.index_put_((corr.batch, corr.obj), torch.ones_like(corr.batch), accumulate=True)
             counts = counts.cpu()

@@ -45,6 +45,11 @@ class EposSparseOutput:
     frag_logits: torch.Tensor
     frag_coords: torch.Tensor
 
+    def float(self) -> EposSparseOutput:
+        """The same output with float32 logits and coordinates (a mixed-precision pass gives 16-bit ones)."""
+        return EposSparseOutput(obj_logits=self.obj_logits.float(), index=self.index,
+                                frag_logits=self.frag_logits.float(), frag_coords=self.frag_coords.float())
+
 
 def foreground_index(obj_label: torch.Tensor, num_objects: int) -> torch.Tensor:
     """Rows ``[b, k, i, j]`` of the foreground pixels (1 <= label <= m) with their GT object k = label - 1.

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from epos_lightning.eval import (
     CORRECT_THS,
@@ -145,6 +146,26 @@ def test_top_n_cut_lets_a_confident_wrong_estimate_push_out_a_correct_one(box_ev
     # score ties keep the input order: the wrong one (first) is kept with the first correct one
     rec = box_evaluator.image_record(1, 0, est_scores=[0.5, 0.5, 0.5], **args)
     assert rec.est_index.tolist() == [0, 1] and box_evaluator.score([rec]).ar_mspd == pytest.approx(0.5)
+
+
+def test_errors_under_mixed_precision_autocast_equal_full_precision():
+    """A float32 evaluator called inside a bfloat16 autocast (Lightning's ``bf16-mixed`` validation) computes its
+    MSSD and MSPD as without it."""
+    ev = Bop19Evaluator(procedural_objects(["lbracket"]), im_width=640, error_types=("mssd", "mspd"),
+                        dtype=torch.float32)
+    rng = np.random.default_rng(5)
+    est_R = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(3)])
+    est_R *= np.linalg.det(est_R)[:, None, None]
+    gt_R, gt_t = _gt([[-10, 5, 700], [40, -20, 900]])
+    args = dict(targets={1: 2}, gt_obj_ids=[1, 1], gt_R_m2c=gt_R, gt_t_m2c=gt_t, gt_visib_fract=[0.8, 0.9],
+                est_obj_ids=[1, 1, 1], est_scores=[0.9, 0.8, 0.7], est_R_m2c=est_R,
+                est_t_m2c=np.array([[-12, 4, 705], [41, -18, 890], [0, 0, 800]], dtype=float), K=K)
+    plain = ev.image_record(1, 0, **args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = ev.image_record(1, 0, **args)
+    for e in ("mssd", "mspd"):
+        assert np.array_equal(plain.errors[e], mixed.errors[e]), e
+        assert np.isfinite(np.diag(plain.errors[e])).all()  # each estimate near its GT (the rest: > diameter)
 
 
 def test_barely_visible_gt_is_no_target_but_its_estimate_uses_a_slot(box_evaluator):

@@ -231,6 +231,22 @@ def test_results_are_ordinary_tensors():
     (torch.ones(3, requires_grad=True) * res.t_m2c[0, 0]).sum().backward()
 
 
+def test_mixed_precision_autocast_does_not_reach_the_fitter():
+    """Under a caller's bfloat16 autocast (Lightning's ``bf16-mixed`` validation) the fitter computes exactly as
+    without it: its matrix products would otherwise run in 16 bits."""
+    rng = np.random.default_rng(23)
+    (u, X, c, pix, K), v = _batch([make_problem(rng, outlier_frac=0.5), make_problem(rng, n_inst=2)], torch.float32,
+                                  "cpu")
+    mi = torch.tensor([1, 2])
+    plain = fit_poses(u, X, c, pix, K, mi, v)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert (K @ K).dtype == torch.bfloat16  # autocast is on here
+        mixed = fit_poses(u, X, c, pix, K, mi, v)
+    for a, b in zip(plain, mixed):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    assert plain.found.sum() == 3
+
+
 def test_valid_first_order_is_a_stable_partition():
     """The uniform sampler draws ranks among the valid correspondences: the order lists them first, in index order."""
     from epos_lightning.fitting.kernels import Problems

@@ -8,7 +8,8 @@ import torch
 from epos_lightning.data.datasets import SyntheticScenes
 from epos_lightning.geometry.camera import project_points, transform_points
 from epos_lightning.inference import PoseEstimator
-from epos_lightning.inference.oracle import oracle_net
+from epos_lightning.inference.oracle import FixedOutputNet, oracle_net
+from epos_lightning.model.outputs import EposSparseOutput
 from epos_lightning.objects import furthest_point_fragments
 from epos_lightning.objects.procedural import procedural_objects
 
@@ -52,6 +53,23 @@ def test_oracle_outputs_give_back_the_gt_poses(batch_and_frags):
             errs.append(float((uv - uv_gt).norm(dim=1).max()))
         assert min(errs) < 2.0, f"image {b}, object {k}: max reprojection error {min(errs):.2f} px"
         assert 0 < float(out.score[e]) <= 1
+
+
+def test_mixed_precision_outputs_give_float32_poses(batch_and_frags):
+    """Under a bfloat16 autocast, with 16-bit network outputs (what ``bf16-mixed`` gives), the estimator casts the
+    outputs to float32 and fits in full precision: the poses are those of the float32 outputs rounded to 16 bits."""
+    models, frags, batch = batch_and_frags
+    centers, sizes = torch.stack([f.centers for f in frags]), torch.stack([f.sizes for f in frags])
+    oracle = oracle_net(batch, len(models), 16).output
+    half = EposSparseOutput(obj_logits=oracle.obj_logits.bfloat16(), index=oracle.index,
+                            frag_logits=oracle.frag_logits.bfloat16(), frag_coords=oracle.frag_coords.bfloat16())
+    targets = [[(k, 1) for k in sorted(set(batch["gt_obj"][b][batch["gt_valid"][b]].tolist()))] for b in range(2)]
+    plain = PoseEstimator(FixedOutputNet(half.float()), centers, sizes)(batch["image"], batch["K"], targets)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = PoseEstimator(FixedOutputNet(half), centers, sizes)(batch["image"], batch["K"], targets)
+    assert mixed.R_m2c.dtype == torch.float32 and len(mixed.score) == len(plain.score) > 0
+    for a, b in ((plain.R_m2c, mixed.R_m2c), (plain.t_m2c, mixed.t_m2c), (plain.score, mixed.score)):
+        assert torch.equal(a, b)
 
 
 def test_bad_targets(batch_and_frags):

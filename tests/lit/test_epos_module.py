@@ -93,6 +93,21 @@ def test_fast_dev_run_with_normalised_coordinate_error():
     assert "val/coord_err_mm" not in trainer.callback_metrics
 
 
+def test_bf16_mixed_precision_trains_and_validates():
+    """``trainer.precision: bf16-mixed`` (on CPU here; the same autocast path as on a GPU) trains and validates."""
+    from lightning.pytorch import Trainer
+
+    torch.manual_seed(0)
+    model = _module(fragment_sizes=torch.full((M, N), 12.0))
+    trainer = Trainer(fast_dev_run=2, accelerator="cpu", precision="bf16-mixed", enable_progress_bar=False,
+                      enable_model_summary=False)
+    data = DataLoader(RandomEposData(4), batch_size=2)
+    trainer.fit(model, train_dataloaders=data, val_dataloaders=data)
+    assert next(model.net.parameters()).dtype == torch.float32  # the weights stay float32, only compute is 16 bits
+    for name in ("val/loss", "val/obj_iou", "val/coord_err_mm"):
+        assert torch.isfinite(trainer.callback_metrics[name]), name
+
+
 def test_weight_decay_groups_and_poly_schedule():
     model = _module(weight_decay=4e-5, max_steps=10, optimizer=partial(torch.optim.SGD, lr=1e-4, momentum=0.9))
     cfg = model.configure_optimizers()
