@@ -18,6 +18,11 @@ Usage::
     python scripts/bench_train.py                       # defaults above, on CUDA if available
     python scripts/bench_train.py --height 240 --width 320 --objects 1 8 --steps 2
     python scripts/bench_train.py --backbone efficientnet_lite0 --output-stride 8 --skip-demo --demo-config ''
+    python scripts/bench_train.py --precision-only       # the demo's step: float32 against bfloat16 autocast
+
+``--precision-only`` times the demo's network (EfficientNet-Lite0, m = ``--demo-objects``, n = 16, demo size,
+trainable batch norm, Adam) one training step in float32, one under bfloat16 autocast (what
+``trainer.precision: bf16-mixed`` does), alternating, in this one process, and prints both medians and their ratio.
 """
 
 from __future__ import annotations
@@ -144,6 +149,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--demo-config", default="configs/demo.yaml", help="config of part 3 ('' skips it)")
     p.add_argument("--demo-config-steps", type=int, default=20, help="timed steps of part 3 (after 5 warm-up)")
     # internal: run one configuration and print JSON
+    p.add_argument("--precision-only", action="store_true",
+                   help="only the demo's step in float32 against bfloat16 autocast")
     p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--m", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--mode", choices=["full", "gathered"], default="gathered", help=argparse.SUPPRESS)
@@ -152,6 +159,9 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(run_single(args)))
         return
 
+    if args.precision_only:
+        _precision_compare(args)
+        return
     threads = args.threads or torch.get_num_threads()
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU ({threads} threads)"
     mem = "peak CUDA memory allocated" if args.device.startswith("cuda") else "peak RSS"
@@ -182,6 +192,42 @@ def main(argv: list[str] | None = None) -> None:
         ips, per_step, bs = _demo_config_throughput(args.demo_config, args.demo_config_steps)
         print(f"{args.demo_config} through the CLI (data rendered on the fly, batch {bs}): {ips:.2f} images/s "
               f"({per_step:.3f} s/step over {args.demo_config_steps} steps after 5 warm-up, data included)")
+
+
+def _precision_compare(args) -> None:
+    """The demo's training step in float32 and under bfloat16 autocast, alternating; medians and their ratio."""
+    device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    m, n, B = args.demo_objects, 16, args.demo_batch
+    net = EposNet(m, n, backbone="efficientnet_lite0", freeze_bn=False).to(device).train()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    batch = _batch(B, args.demo_height, args.demo_width, m, n, args.fg_fraction, device)
+
+    def step(bf16: bool) -> float:
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = net.forward_train(batch["image"], batch["obj_label"])
+            loss = epos_loss(out, batch["obj_label"], batch["frag_label"], batch["frag_coords"]).total
+        loss.backward()
+        opt.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0
+
+    step(False), step(True)  # warm-up, optimiser state
+    times = {False: [], True: []}
+    for _ in range(max(args.steps, 1)):
+        for bf16 in (False, True):
+            times[bf16].append(step(bf16))
+    fp32, bf16 = (sorted(times[k])[len(times[k]) // 2] for k in (False, True))
+    print(f"# demo training step (efficientnet_lite0, m={m}, n={n}, {args.demo_height}x{args.demo_width}, batch {B}, "
+          f"{args.device}, {torch.get_num_threads()} threads), median of {len(times[False])} alternating steps")
+    print(f"float32 {fp32:.3f} s, bfloat16 autocast {bf16:.3f} s: bf16 / fp32 time {bf16 / fp32:.3f}")
 
 
 def _demo_config_throughput(config: str, steps: int) -> tuple[float, float, int]:
