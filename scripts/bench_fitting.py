@@ -10,8 +10,14 @@ instances of their problem, recall over all GT instances, all computed by the pa
 (:mod:`epos_lightning.fitting.benchmark`). Each method runs ``--repeat`` times (3), interleaved with the others,
 and the fastest run counts, so that a slow phase of a shared machine does not decide a ratio.
 
+Every method is randomised (ours: ``FitOptions.seed``; PoseLib: its ``RansacOptions`` seed; OpenCV:
+``cv2.setRNGSeed``). ``--sampler-seeds 0,1,2,3,4`` gives the runs of each method these seeds in turn (at least one
+run per seed) and reports each method's accuracy as the mean over them: the expected accuracy of the method, not
+that of one random stream, where a single hard problem solved by one stream and missed by another moves a level's
+mean.
+
     python scripts/bench_fitting.py [--data PATH] [--fresh 100] [--fresh-seeds 1,2,3] [--no-public]
-                                    [--methods ours,poselib,cv_p3p,cv_usac] [--repeat 3]
+                                    [--methods ours,poselib,cv_p3p,cv_usac] [--repeat 3] [--sampler-seeds 0]
 
 Fresh problems are drawn at the public set's difficulty levels (``LEVELS``) from several seeds; the report gives
 each level's recall per method as mean and spread over the seeds, so a change that helps one set and hurts another
@@ -65,12 +71,13 @@ def _sequential(fit_one, c, n_inst):
     return ests
 
 
-def run_poselib(ps, tau=4.0, iters=400):
+def run_poselib(ps, tau=4.0, iters=400, seed=0):
     import poselib
 
     K = ps.K
     cam = {"model": "PINHOLE", "width": 640, "height": 480, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
-    ropt = {"max_iterations": iters, "min_iterations": min(iters, 100), "max_reproj_error": tau, "success_prob": 0.99}
+    ropt = {"max_iterations": iters, "min_iterations": min(iters, 100), "max_reproj_error": tau, "success_prob": 0.99,
+            "seed": seed}
 
     def fit_one(uv, xyz):
         pose, info = poselib.estimate_absolute_pose(uv, xyz, cam, ropt, {})
@@ -80,10 +87,11 @@ def run_poselib(ps, tau=4.0, iters=400):
     return _run_peer(ps, fit_one)
 
 
-def run_opencv(ps, usac: bool, tau=4.0, iters=400):
+def run_opencv(ps, usac: bool, tau=4.0, iters=400, seed=0):
     import cv2
 
     cv2.setNumThreads(1)
+    cv2.setRNGSeed(seed)
     K = ps.K
 
     def fit_one(uv, xyz):
@@ -168,35 +176,51 @@ def parse_variant(text: str) -> dict:
     return options
 
 
-def measure(ps: ProblemSet, methods: list[str], variants: list[str], repeat: int) -> list[dict]:
-    """Every method on ``ps``, ``repeat`` times interleaved (a slow phase of the machine then hits all alike); the
-    fastest run of each counts (results are deterministic, so its accuracy is that of every run): by CPU time, on
-    CUDA by wall time. Returns per method: name, metrics (overall and per level), median / total wall s, CPU s."""
-    runs = []  # name, run() -> (estimates, median wall s (nan: batched), total wall s, total CPU s)
+def _mean_metrics(ms: list[dict]) -> dict:
+    """The mean of metric dicts of one shape (nested per level; counts and unknown values taken from the first)."""
+    out = {}
+    for k, v in ms[0].items():
+        if isinstance(v, dict):
+            out[k] = _mean_metrics([m[k] for m in ms])
+        elif isinstance(v, float):
+            out[k] = float(np.mean([m[k] for m in ms]))
+        else:
+            out[k] = v
+    return out
+
+
+def measure(ps: ProblemSet, methods: list[str], variants: list[str], repeat: int,
+            sampler_seeds: tuple[int, ...] = (0,)) -> list[dict]:
+    """Every method on ``ps``, ``max(repeat, len(sampler_seeds))`` times interleaved (a slow phase of the machine
+    then hits all alike), run k with sampler seed ``sampler_seeds[k % len]``; the accuracy is the mean over the
+    seeds, the fastest run counts for the time: by CPU time, on CUDA by wall time. Returns per method: name, metrics
+    (overall and per level), median / total wall s, CPU s."""
+    runs = []  # name, run(seed) -> (estimates, median wall s (nan: batched), total wall s, total CPU s)
     if "poselib" in methods:
-        runs.append(("poselib_400", lambda: _with_median(*run_poselib(ps))))
+        runs.append(("poselib_400", lambda s: _with_median(*run_poselib(ps, seed=s))))
     if "cv_p3p" in methods:
-        runs.append(("cv_p3p_lm", lambda: _with_median(*run_opencv(ps, usac=False))))
+        runs.append(("cv_p3p_lm", lambda s: _with_median(*run_opencv(ps, usac=False, seed=s))))
     if "cv_usac" in methods:
-        runs.append(("cv_usac_default", lambda: _with_median(*run_opencv(ps, usac=True))))
+        runs.append(("cv_usac_default", lambda s: _with_median(*run_opencv(ps, usac=True, seed=s))))
     if "ours" in methods:
         for dev in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
             for variant in variants:
                 kw = parse_variant(variant)
                 run_ours(ps, device=dev, **kw)  # warm-up (allocator, kernels)
                 name = f"ours_{variant}_{dev}"
-                runs.append((name, lambda dev=dev, kw=kw: _batched(*run_ours(ps, device=dev, **kw))))
-    best, metrics = {}, {}
-    for _ in range(max(repeat, 1)):
+                runs.append((name, lambda s, dev=dev, kw=kw: _batched(*run_ours(ps, device=dev, **{"seed": s, **kw}))))
+    best, scored = {}, {}
+    for k in range(max(repeat, len(sampler_seeds), 1)):
+        seed = sampler_seeds[k % len(sampler_seeds)]
         for name, run in runs:
-            ests, med, tot, cpu = run()
-            if name not in metrics:
-                metrics[name] = (evaluate(ps, ests), by_level(ps, ests))
+            ests, med, tot, cpu = run(seed)
+            if k < len(sampler_seeds):
+                scored.setdefault(name, []).append({"overall": evaluate(ps, ests), "levels": by_level(ps, ests)})
             speed = tot if name.endswith("_cuda") else cpu
             if name not in best or speed < best[name][0]:
                 best[name] = (speed, med, tot, cpu)
-    return [{"name": name, "overall": metrics[name][0], "levels": metrics[name][1], "med": best[name][1],
-                 "total": best[name][2], "cpu": best[name][3]} for name, _ in runs]
+    return [{"name": name, **_mean_metrics(scored[name]), "med": best[name][1], "total": best[name][2],
+             "cpu": best[name][3]} for name, _ in runs]
 
 
 def print_set(ps: ProblemSet, rows: list[dict]) -> None:
@@ -262,6 +286,8 @@ def main(argv: list[str] | None = None) -> None:
                          "extra_iterations=0 (the paper's fixed budget), sampler=confidence_ordered+confidence=0.99")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per method, interleaved; the fastest counts")
+    ap.add_argument("--sampler-seeds", default="0",
+                    help="comma list of the methods' random seeds, one run each at least; accuracy is their mean")
     args = ap.parse_args(argv)
     if args.fresh < 0:
         raise ValueError(f"--fresh: expected a number of problems >= 0, got {args.fresh}")
@@ -269,6 +295,12 @@ def main(argv: list[str] | None = None) -> None:
         seeds = [int(x) for x in args.fresh_seeds.split(",") if x.strip()]
     except ValueError:
         raise ValueError(f"--fresh-seeds: expected a comma list of integers, got {args.fresh_seeds!r}") from None
+    try:
+        sampler_seeds = tuple(int(x) for x in args.sampler_seeds.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"--sampler-seeds: expected a comma list of integers, got {args.sampler_seeds!r}") from None
+    if not sampler_seeds:
+        raise ValueError("--sampler-seeds: expected at least one seed")
     if args.threads:
         torch.set_num_threads(args.threads)
     methods, variants = args.methods.split(","), args.ours_variants.split(",")
@@ -277,14 +309,15 @@ def main(argv: list[str] | None = None) -> None:
     for seed in seeds if args.fresh else []:
         ps = generate_problems(public, args.fresh, seed)
         ps.name = f"fresh (seed {seed})"
-        fresh_rows.append(measure(ps, methods, variants, args.repeat))
+        fresh_rows.append(measure(ps, methods, variants, args.repeat, sampler_seeds))
         print_set(ps, fresh_rows[-1])
+    streams = f"; accuracy: mean over sampler seeds {list(sampler_seeds)}" if len(sampler_seeds) > 1 else ""
     if fresh_rows:
-        print_levels(f"fresh problems, {args.fresh} per seed, seeds {seeds}", fresh_rows)
+        print_levels(f"fresh problems, {args.fresh} per seed, seeds {seeds}{streams}", fresh_rows)
     if args.public:
-        rows = measure(public, methods, variants, args.repeat)
+        rows = measure(public, methods, variants, args.repeat, sampler_seeds)
         print_set(public, rows)
-        print_levels("public set", [rows])
+        print_levels(f"public set{streams}", [rows])
 
 
 if __name__ == "__main__":
