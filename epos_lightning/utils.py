@@ -53,13 +53,20 @@ def check_shape(x: torch.Tensor, name: str, shape: str) -> dict[str, int]:
 
 
 def check_intrinsics(K: torch.Tensor, name: str = "K") -> None:
-    """Check a (..., 3, 3) pinhole matrix: finite, positive focal lengths, last row (0, 0, 1)."""
+    """Check a (..., 3, 3) pinhole matrix: finite, positive focal lengths, no skew, last row (0, 0, 1).
+
+    Skew is refused rather than half-honoured: pyrender's camera, kornia's projection and OpenCV have no skew term,
+    so ground-truth maps and projections would disagree with the fitter (which, like the BOP toolkit, uses all of K).
+    """
     check_shape(K, name, "* 3 3")
     if not torch.isfinite(K).all():
         raise ValueError(f"{name}: intrinsics contain NaN or inf")
     if (K[..., 0, 0] <= 0).any() or (K[..., 1, 1] <= 0).any():
         raise ValueError(f"{name}: focal lengths must be positive, got fx={K[..., 0, 0].tolist()}, "
                          f"fy={K[..., 1, 1].tolist()}")
+    if (K[..., 0, 1].abs() > 1e-9 * K[..., 0, 0]).any() or (K[..., 1, 0].abs() > 1e-9 * K[..., 1, 1]).any():
+        raise ValueError(f"{name}: expected no skew (K[0][1] = K[1][0] = 0; the renderer, like OpenCV, has no skew "
+                         f"term), got K[0][1]={K[..., 0, 1].tolist()}, K[1][0]={K[..., 1, 0].tolist()}")
     last = torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype, device=K.device)
     if not torch.allclose(K[..., 2, :], last.expand_as(K[..., 2, :])):
         raise ValueError(f"{name}: last row must be (0, 0, 1), got {K[..., 2, :].tolist()}")

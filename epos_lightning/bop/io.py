@@ -12,9 +12,10 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
 from PIL import Image
 
-from epos_lightning.utils import atomic_path, read_json, write_json_atomic
+from epos_lightning.utils import atomic_path, check_intrinsics, read_json, write_json_atomic
 
 
 def _num(value, where: str, positive: bool = False) -> float:
@@ -44,11 +45,9 @@ def _int_keys(raw, path: Path) -> dict[int, object]:
 
 
 def check_K(K: np.ndarray, where: str) -> np.ndarray:
-    """Validate a 3x3 pinhole matrix (positive focal lengths, last row 0 0 1)."""
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"{where}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]):
-        raise ValueError(f"{where}: the last row of K must be 0 0 1, got {K[2].tolist()}")
+    """Validate a 3x3 pinhole matrix (``utils.check_intrinsics``: finite, positive focal lengths, no skew, last row
+    0 0 1); the error names ``where``."""
+    check_intrinsics(torch.as_tensor(np.asarray(K, dtype=np.float64)), where)
     return K
 
 
