@@ -41,10 +41,11 @@ from epos_lightning.fitting.benchmark import (
     ProblemSet,
     by_level,
     collect_estimates,
-    evaluate,
     generate_problems,
     load_npz,
     problem_batches,
+    problem_records,
+    summarize,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -215,7 +216,9 @@ def measure(ps: ProblemSet, methods: list[str], variants: list[str], repeat: int
         for name, run in runs:
             ests, med, tot, cpu = run(seed)
             if k < len(sampler_seeds):
-                scored.setdefault(name, []).append({"overall": evaluate(ps, ests), "levels": by_level(ps, ests)})
+                records = problem_records(ps, ests)  # the errors once, scored overall and per level
+                scored.setdefault(name, []).append({"overall": summarize(records),
+                                                    "levels": by_level(ps, ests, records)})
             speed = tot if name.endswith("_cuda") else cpu
             if name not in best or speed < best[name][0]:
                 best[name] = (speed, med, tot, cpu)

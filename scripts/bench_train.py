@@ -53,6 +53,10 @@ def _batch(batch_size: int, height: int, width: int, m: int, n: int, fg_fraction
     }
 
 
+def _median(times: list[float]) -> float:
+    return sorted(times)[len(times) // 2]
+
+
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kilobytes
 
@@ -98,7 +102,7 @@ def run_single(args) -> dict:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else _rss_mb()
-    t = sorted(times)[len(times) // 2]
+    t = _median(times)
     # Exact size of the head outputs (float32) of one forward: what the two modes differ in.
     pixels = args.batch * (args.height // 4) * (args.width // 4)
     channels = 4 * args.m * args.fragments + args.m + 1
@@ -148,9 +152,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--skip-demo", action="store_true")
     p.add_argument("--demo-config", default="configs/demo.yaml", help="config of part 3 ('' skips it)")
     p.add_argument("--demo-config-steps", type=int, default=20, help="timed steps of part 3 (after 5 warm-up)")
-    # internal: run one configuration and print JSON
     p.add_argument("--precision-only", action="store_true",
                    help="only the demo's step in float32 against bfloat16 autocast")
+    # internal: run one configuration and print JSON
     p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--m", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--mode", choices=["full", "gathered"], default="gathered", help=argparse.SUPPRESS)
@@ -224,7 +228,7 @@ def _precision_compare(args) -> None:
     for _ in range(max(args.steps, 1)):
         for bf16 in (False, True):
             times[bf16].append(step(bf16))
-    fp32, bf16 = (sorted(times[k])[len(times[k]) // 2] for k in (False, True))
+    fp32, bf16 = _median(times[False]), _median(times[True])
     print(f"# demo training step (efficientnet_lite0, m={m}, n={n}, {args.demo_height}x{args.demo_width}, batch {B}, "
           f"{args.device}, {torch.get_num_threads()} threads), median of {len(times[False])} alternating steps")
     print(f"float32 {fp32:.3f} s, bfloat16 autocast {bf16:.3f} s: bf16 / fp32 time {bf16 / fp32:.3f}")

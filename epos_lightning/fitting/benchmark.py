@@ -264,6 +264,13 @@ def evaluate(ps: ProblemSet, estimates: Sequence[Sequence[Estimate]], problems: 
     """BOP19 scores of the estimates over the GT instances of ``problems`` (default all), each problem scored as an
     image whose targets are its instances: AR_MSPD, AR_MSSD, and the success rates MSPD < 10 px and MSSD < 0.1 of
     the diameter (the recalls at those thresholds). MSPD needs no width normalisation: the problems are VGA."""
+    return summarize(problem_records(ps, estimates, problems))
+
+
+def problem_records(ps: ProblemSet, estimates: Sequence[Sequence[Estimate]], problems: Sequence[int] | None = None
+                    ) -> list[ImageRecord]:
+    """The BOP19 record (errors of every estimate against every GT instance) of each of ``problems`` (default all),
+    in that order; :func:`evaluate` and :func:`by_level` score subsets of them."""
     problems = range(len(ps.corr)) if problems is None else problems
     records = []
     for p in problems:
@@ -285,16 +292,24 @@ def evaluate(ps: ProblemSet, estimates: Sequence[Sequence[Estimate]], problems: 
         records.append(ImageRecord(scene_id=0, im_id=int(p), gt_obj_ids=np.full(m, o), gt_valid=np.ones(m, bool),
                                    est_obj_ids=np.full(len(ests), o), est_scores=np.array([e[2] for e in ests]),
                                    est_index=np.arange(len(ests)), errors=errors, num_estimates=len(ests)))
+    return records
+
+
+def summarize(records: Sequence[ImageRecord]) -> dict[str, float]:
+    """The scores of :func:`evaluate` from records of :func:`problem_records`."""
     scores = score_records(records, error_types=("mssd", "mspd"))
     return {"mspd10": scores.scores["mspd"].recalls[1], "mssd01": scores.scores["mssd"].recalls[1],
             "ar_mspd": scores.ar_mspd, "ar_mssd": scores.ar_mssd}
 
 
-def by_level(ps: ProblemSet, estimates: Sequence[Sequence[Estimate]]) -> dict[str, dict]:
-    """:func:`evaluate` per difficulty level, with the level's problem count and mean share within tau."""
+def by_level(ps: ProblemSet, estimates: Sequence[Sequence[Estimate]],
+             records: Sequence[ImageRecord] | None = None) -> dict[str, dict]:
+    """:func:`evaluate` per difficulty level, with the level's problem count and mean share within tau;
+    ``records`` (:func:`problem_records` of all problems) saves computing the errors again."""
+    records = problem_records(ps, estimates) if records is None else records
     out = {}
     for level in sorted(set(ps.prob_level.tolist())):
         problems = [p for p in range(len(ps.corr)) if ps.prob_level[p] == level]
-        out[level] = dict(evaluate(ps, estimates, problems), problems=len(problems),
+        out[level] = dict(summarize([records[p] for p in problems]), problems=len(problems),
                           within_tau=float(np.mean(ps.within_tau[problems])) if ps.within_tau is not None else None)
     return out
