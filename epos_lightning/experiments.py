@@ -53,8 +53,9 @@ class CurveCheckpoints(Callback):
     """Saves ``step_XXXXXXX.ckpt`` at the curve's steps (with its training time in ``step_XXXXXXX.json``), and
     ``resume.ckpt`` every ``save_minutes`` and at the end of training."""
 
-    def __init__(self, dirpath: Path, steps: list[int], save_minutes: float):
+    def __init__(self, dirpath: Path, steps: list[int], save_minutes: float, stop_step: int | None = None):
         self.dirpath, self.steps, self.save_seconds = Path(dirpath), set(steps), 60.0 * save_minutes
+        self.stop_step = stop_step
         self._last_save = time.monotonic()
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
@@ -63,7 +64,9 @@ class CurveCheckpoints(Callback):
             _save(trainer, self.dirpath / f"step_{step:07d}.ckpt")
             write_json_atomic(self.dirpath / f"step_{step:07d}.json",
                               {"step": step, "train_seconds": _train_seconds(trainer)})
-        if time.monotonic() - self._last_save > self.save_seconds:
+        if self.stop_step is not None and step >= self.stop_step:
+            trainer.should_stop = True  # on_train_end writes the resume checkpoint
+        elif time.monotonic() - self._last_save > self.save_seconds:
             self.resume_checkpoint(trainer)
 
     def on_train_end(self, trainer, pl_module) -> None:
@@ -83,9 +86,9 @@ def _hms(seconds: float) -> str:
 
 def train_for(config: str, out: Path, extra: list[str], budget_s: float, horizon: int, steps: list[int] = (),
               resume: Path | None = None, trained_s: float = 0.0, save_minutes: float = 10.0,
-              decay_by_time: bool = False) -> Path:
+              decay_by_time: bool = False, stop_step: int | None = None) -> Path:
     """``epos fit`` of ``config`` + ``extra`` until ``trained_s + budget_s`` seconds of training time (the trainer's
-    ``max_time``, restored from ``resume``) or ``horizon`` steps, without validation; checkpoints in
+    ``max_time``, restored from ``resume``), ``horizon`` steps or ``stop_step``, without validation; checkpoints in
     ``out/checkpoints`` (:class:`CurveCheckpoints`). The learning-rate schedule runs over ``horizon`` steps, or
     with ``decay_by_time`` ends at the time budget when that comes first. Returns the final checkpoint."""
     ckpt_dir = out / "checkpoints"
@@ -96,7 +99,7 @@ def train_for(config: str, out: Path, extra: list[str], budget_s: float, horizon
     cli = run_cli(args, run=False)
     dm = cli.datamodule
     dm.train_samples = horizon * dm.batch_size * cli.trainer.world_size  # one epoch: no scene is seen twice
-    cli.trainer.callbacks.append(CurveCheckpoints(ckpt_dir, steps, save_minutes))
+    cli.trainer.callbacks.append(CurveCheckpoints(ckpt_dir, steps, save_minutes, stop_step))
     print(f"training {cli.model.hparams.backbone} for {budget_s / 60:.1f} min of training time"
           + (f", resuming {resume}" if resume else "") + f"; TensorBoard: tensorboard --logdir {out}")
     cli.trainer.fit(cli.model, datamodule=dm, ckpt_path=str(resume) if resume else None)

@@ -19,10 +19,14 @@ Usage::
     python scripts/bench_train.py --height 240 --width 320 --objects 1 8 --steps 2
     python scripts/bench_train.py --backbone efficientnet_lite0 --output-stride 8 --skip-demo --demo-config ''
     python scripts/bench_train.py --precision-only       # the demo's step: float32 against bfloat16 autocast
+    python scripts/bench_train.py --precision-loop 3     # the same through the CLI, data included, 3 rounds each
 
 ``--precision-only`` times the demo's network (EfficientNet-Lite0, m = ``--demo-objects``, n = 16, demo size,
 trainable batch norm, Adam) one training step in float32, one under bfloat16 autocast (what
 ``trainer.precision: bf16-mixed`` does), alternating, in this one process, and prints both medians and their ratio.
+``--precision-loop R`` runs part 3 (the demo config through the CLI, data rendered on the fly) R times with
+``trainer.precision`` 32-true and R times with bf16-mixed, alternating, and prints the images/s of each round and the
+ratio of the medians: the step alone leaves out the rendering workers that share the cores with it.
 """
 
 from __future__ import annotations
@@ -154,6 +158,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--demo-config-steps", type=int, default=20, help="timed steps of part 3 (after 5 warm-up)")
     p.add_argument("--precision-only", action="store_true",
                    help="only the demo's step in float32 against bfloat16 autocast")
+    p.add_argument("--precision-loop", type=int, default=0, metavar="R",
+                   help="only part 3, R rounds each in 32-true and bf16-mixed, alternating")
     # internal: run one configuration and print JSON
     p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--m", type=int, default=1, help=argparse.SUPPRESS)
@@ -165,6 +171,9 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.precision_only:
         _precision_compare(args)
+        return
+    if args.precision_loop:
+        _precision_loop(args)
         return
     threads = args.threads or torch.get_num_threads()
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU ({threads} threads)"
@@ -234,7 +243,21 @@ def _precision_compare(args) -> None:
     print(f"float32 {fp32:.3f} s, bfloat16 autocast {bf16:.3f} s: bf16 / fp32 time {bf16 / fp32:.3f}")
 
 
-def _demo_config_throughput(config: str, steps: int) -> tuple[float, float, int]:
+def _precision_loop(args) -> None:
+    rates: dict[str, list[float]] = {"32-true": [], "bf16-mixed": []}
+    for r in range(args.precision_loop):
+        for precision, got in rates.items():
+            ips, per_step, _ = _demo_config_throughput(args.demo_config, args.demo_config_steps,
+                                                       ["--trainer.precision", precision])
+            got.append(ips)
+            print(f"round {r + 1}, {precision}: {ips:.2f} images/s ({per_step:.3f} s/step)", flush=True)
+    fp32, bf16 = (_median(v) for v in rates.values())
+    print(f"# {args.demo_config} through the CLI, data included, median of {args.precision_loop} rounds of "
+          f"{args.demo_config_steps} steps: float32 {fp32:.2f} images/s, bf16-mixed {bf16:.2f}: bf16 / fp32 "
+          f"images/s {bf16 / fp32:.3f}")
+
+
+def _demo_config_throughput(config: str, steps: int, extra: list[str] = ()) -> tuple[float, float, int]:
     import tempfile
 
     from lightning.pytorch import Callback
@@ -252,7 +275,7 @@ def _demo_config_throughput(config: str, steps: int) -> tuple[float, float, int]
     with tempfile.TemporaryDirectory() as tmp:
         cli = run_cli(["-c", config, "--trainer.max_steps", str(warm + steps), "--trainer.limit_val_batches", "0",
                        "--trainer.logger.init_args.save_dir", tmp, "--trainer.enable_checkpointing", "false",
-                       "--trainer.callbacks", "[]", "--model.log_images_every_n_steps", "0"], run=False)
+                       "--trainer.callbacks", "[]", "--model.log_images_every_n_steps", "0", *extra], run=False)
         timer = StepTimes()
         cli.trainer.callbacks.append(timer)
         cli.trainer.fit(cli.model, cli.datamodule)

@@ -1,7 +1,7 @@
 """A learning curve that can be extended: one training run, scored at roughly doubling step counts.
 
     python scripts/learning_curve.py --config configs/demo.yaml --budget-minutes 120 [--resume] [--out DIR]
-                                     [--dataset DIR] [--first-step 125] [--horizon-steps 64000]
+                                     [--dataset DIR] [--first-step 125] [--horizon-steps 64000] [--until-step N]
                                      [-- extra `epos fit` arguments]
 
 Trains ``--config`` (plus the extra arguments) for ``--budget-minutes`` of training time and saves a checkpoint at
@@ -14,7 +14,8 @@ per target (``epos_lightning.inference.breakdown``), against training images see
 ``--resume`` continues the run in ``OUT`` from its newest checkpoint (the same config and arguments, else it is
 refused) for another ``--budget-minutes``, so a curve grows across sittings; the training clock, the optimiser and
 the data stream go on where they stopped. A checkpoint is also written every ``--save-minutes`` and at the end, so
-an interrupted sitting loses at most that much.
+an interrupted sitting loses at most that much. ``--until-step N`` ends the sitting at step N if the budget lasts
+that long (e.g. at the next point of the curve, whatever the machine's speed that day).
 
 The learning rate follows the config's schedule over ``--horizon-steps`` (not over the budget, which changes from
 sitting to sitting): with the default horizon it stays near its peak, so each point is a snapshot of a run that
@@ -99,11 +100,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-step", type=int, default=125, help="the first point; then every doubling")
     p.add_argument("--horizon-steps", type=int, default=64000, help="length of the learning-rate schedule")
     p.add_argument("--save-minutes", type=float, default=10.0, help="a resume checkpoint at least this often")
+    p.add_argument("--until-step", type=int, default=None, metavar="N",
+                   help="end this sitting at step N at the latest (the budget still bounds it)")
     a = p.parse_args(own)
     if not a.budget_minutes >= 0:
         p.error(f"--budget-minutes: expected minutes >= 0, got {a.budget_minutes}")
     if a.first_step < 1 or a.horizon_steps < a.first_step:
         p.error(f"--first-step/--horizon-steps: need 1 <= first ({a.first_step}) <= horizon ({a.horizon_steps})")
+    if a.until_step is not None and not 1 <= a.until_step <= a.horizon_steps:
+        p.error(f"--until-step: expected a step in 1..{a.horizon_steps} (the horizon), got {a.until_step}")
     if not Path(a.config).is_file():
         p.error(f"--config: {a.config}: file not found")
     if a.dataset is not None and not (a.dataset / "test").is_dir():
@@ -135,10 +140,12 @@ def main(argv: list[str] | None = None) -> int:
     BopDataset(dataset, "test")  # refuses a broken dataset before any training
 
     steps = curve_steps(a.first_step, a.horizon_steps)
-    trained_s = read_json(resume.with_suffix(".json"))["train_seconds"] if resume else 0.0
+    done_info = read_json(resume.with_suffix(".json")) if resume else {"step": 0, "train_seconds": 0.0}
+    if a.until_step is not None and a.until_step <= done_info["step"]:
+        p.error(f"--until-step: the run in {out} is at step {done_info['step']} already")
     if a.budget_minutes > 0:
-        train_for(a.config, out, extra, 60.0 * a.budget_minutes, a.horizon_steps, steps, resume, trained_s,
-                  a.save_minutes)
+        train_for(a.config, out, extra, 60.0 * a.budget_minutes, a.horizon_steps, steps, resume,
+                  done_info["train_seconds"], a.save_minutes, stop_step=a.until_step)
     csv_path = out / "learning_curve.csv"
     rows = read_rows(csv_path)
     done = {r["step"] for r in rows}

@@ -1,5 +1,6 @@
 """``scripts/learning_curve.py`` on a tiny budget: checkpoints at doubling steps, one CSV row and one plot point each,
-a second sitting (``--resume``) continues the same run where it stopped, and mismatched settings are refused;
+later sittings (``--resume``) continue the same run where it stopped (``--until-step`` ends one at a given step),
+and mismatched settings are refused;
 ``scripts/efficiency_study.py`` trains and scores its variants and skips those measured already."""
 
 import csv
@@ -38,7 +39,14 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
         lc.main([*common, "--budget-minutes", "1", *tiny(tmp_path)])
     with pytest.raises(SystemExit):  # other settings are another run
         lc.main([*common, "--budget-minutes", "1", "--resume", *tiny(tmp_path), "--model.optimizer.lr", "0.1"])
-    # the horizon ends this sitting; the budget is only a bound, wide for a loaded machine
+    # --until-step ends the second sitting, the horizon the third; the budget is only a bound, wide for a loaded
+    # machine
+    with pytest.raises(SystemExit):  # a step the run has passed already
+        lc.main([*common, "--budget-minutes", "5", "--resume", "--until-step", str(stopped), *tiny(tmp_path)])
+    mid = stopped + 1
+    assert lc.main([*common, "--budget-minutes", "5", "--resume", "--until-step", str(mid), *tiny(tmp_path)]) == 0
+    assert json.loads((out / "checkpoints" / "resume.json").read_text())["step"] == mid
+    assert mid in [r["step"] for r in lc.read_rows(out / "learning_curve.csv")]
     assert lc.main([*common, "--budget-minutes", "5", "--resume", *tiny(tmp_path)]) == 0
 
     with open(out / "learning_curve.csv", newline="") as f:
@@ -55,9 +63,10 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
         assert im.width > 500 and im.height > 300
     # The second sitting started from the first one's last step, not from scratch.
     versions = sorted((out / "lightning").iterdir())
-    assert len(versions) == 2
-    events = EventAccumulator(str(versions[1])).Reload()
-    assert min(e.step for e in events.Scalars("train/loss")) >= stopped
+    assert len(versions) == 3
+    for version, start in zip(versions[1:], (stopped, mid)):
+        events = EventAccumulator(str(version)).Reload()
+        assert min(e.step for e in events.Scalars("train/loss")) >= start
 
 
 def test_efficiency_study_runs_and_skips_measured_variants(tmp_path, monkeypatch, capsys, load_script):
