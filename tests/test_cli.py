@@ -53,6 +53,26 @@ def test_fit_logs_checkpoints_and_resumes(tmp_path):
         assert f"{'val' if sub == 'validate' else 'test'}/loss" in done.trainer.callback_metrics
 
 
+def test_a_resumed_fit_goes_on_with_the_samples_it_had_not_seen(tmp_path):
+    """Oracle: the uninterrupted run. Stopped mid-epoch (in epochs 0 and 1 of 3 steps) and resumed, a run trains on
+    the samples the uninterrupted one trains on next, not on the epoch's first ones again."""
+    def fit(name, max_steps, ckpt=None):
+        rec = tmp_path / name
+        args = ["fit", *tiny(tmp_path, "--trainer.max_steps", str(max_steps), "--data.train_samples", "6",
+                             "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
+                             f"--trainer.callbacks.out_dir={rec}"), *(["--ckpt_path", str(ckpt)] if ckpt else [])]
+        cli = run_cli(args)
+        samples = json.loads((rec / "samples_rank0.json").read_text())["samples"]
+        return samples, Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+
+    whole, _ = fit("whole", 5)
+    assert sorted(i for _, i in whole[:6]) == list(range(6)) and whole[6:] != whole[:4]  # epochs 0 and 1
+    first, ckpt = fit("first", 2)
+    second, ckpt = fit("second", 4, ckpt)
+    third, _ = fit("third", 5, ckpt)
+    assert first == whole[:4] and second == whole[4:8] and third == whole[8:10]
+
+
 def test_bad_settings_name_the_setting(tmp_path):
     """run_cli raises (the ``epos`` entry point prints the one line; tests/test_bad_input.py)."""
     import argparse

@@ -20,7 +20,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from epos_lightning.data.augment import PhotometricAugmentation
-from epos_lightning.data.datasets import BopScenes, ImageFolder, SceneGroupedSampler, SyntheticScenes
+from epos_lightning.data.datasets import BopScenes, ImageFolder, SyntheticScenes, TrainingOrder
 from epos_lightning.data.scenes import OBJECT_SIZE, PhotoBackgrounds, check_placement
 from epos_lightning.model.deeplab import LABEL_STRIDE
 from epos_lightning.objects.fragments import Fragments, load_or_compute_fragments
@@ -221,17 +221,29 @@ class EposDataModule(L.LightningDataModule):
         # Workers are spawned, not forked: a process that already holds a GL context (the main process renders
         # pose overlays) makes forked workers hang when they open their own.
         sampler, drop_last = None, shuffle and len(ds) >= self.batch_size
-        if shuffle and getattr(ds, "crops_per_image", 1) > 1:  # the windows of a scene stay together
-            sampler, shuffle = SceneGroupedSampler(len(ds), ds.crops_per_image, self.seed), False
+        if shuffle:  # a seeded order, resumable mid-epoch; the windows of a scene stay together
+            sampler, shuffle = TrainingOrder(len(ds), getattr(ds, "crops_per_image", 1), self.seed), False
         return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, sampler=sampler,
                           num_workers=self.num_workers, drop_last=drop_last,
                           persistent_workers=self.persistent_workers, pin_memory=torch.cuda.is_available(),
                           multiprocessing_context="spawn" if self.num_workers > 0 else None)
 
     def train_dataloader(self) -> DataLoader:
+        """The training loader. Resumed from a mid-epoch checkpoint (``epos fit --ckpt_path``), it goes on with the
+        epoch's samples that were not seen before it (Lightning restarts a loader at its first batch and only warns
+        that it "is not resumable"): the order is a function of the seed and the epoch, and the steps done tell
+        where in it the run stopped. Under DDP the samples that remain are shared among the ranks as before."""
         if self.train_set is None:
             self.setup("fit")
-        return self._loader(self.train_set, shuffle=True)
+        loader = self._loader(self.train_set, shuffle=True)
+        trainer = self.trainer
+        if trainer is not None and isinstance(loader.sampler, TrainingOrder):
+            per_rank = self.batch_size * trainer.world_size  # samples of the order per optimiser step and rank
+            batches_per_epoch = len(loader.sampler) // per_rank
+            done = trainer.global_step * trainer.accumulate_grad_batches - trainer.current_epoch * batches_per_epoch
+            if 0 < done < batches_per_epoch:
+                loader.sampler.start_at(trainer.current_epoch, done * per_rank)
+        return loader
 
     def val_dataloader(self) -> DataLoader | list:
         if self.val_set is None:

@@ -2,10 +2,10 @@
 
 ``SyntheticScenes``: k random objects in random poses in front of the camera (mutual occlusion, random lighting,
 procedural backgrounds), a pure function of (seed, index), either whole frames or training windows cut from them
-(``crop``; written by hand, with :class:`SceneGroupedSampler`, since torch's samplers shuffle single indices and a
-window must come from the scene its neighbours came from). ``BopScenes``: images and GT poses of a BOP split, the
-GT maps rendered from the poses (optionally intersected with BOP ``mask_visib``), images resized to the configured
-size with K adjusted. Both return the same sample dict (batch-first after collation):
+(``crop``; written by hand, with :class:`TrainingOrder`, since torch's samplers shuffle single indices and a
+window must come from the scene its neighbours came from, and cannot start a pass mid-epoch). ``BopScenes``: images
+and GT poses of a BOP split, the GT maps rendered from the poses (optionally intersected with BOP ``mask_visib``),
+images resized to the configured size with K adjusted. Both return the same sample dict (batch-first after collation):
 
     image (3, H, W) float32 in [0, 1]; K (3, 3) float32 (input resolution)
     obj_label (h, w) int64 (0 = background, k + 1 = object index k); frag_label (h, w) int64
@@ -122,7 +122,7 @@ class SyntheticScenes(_GTDataset):
             objects keep their size in pixels, so a network trained on windows (fully convolutional) runs on whole
             frames; more of each window is foreground, and one render serves several windows. Samples
             ``k * crops_per_image .. + crops_per_image - 1`` are the windows of scene ``k`` (the last rendered
-            scene is kept, so keep them together: :class:`SceneGroupedSampler`). None: whole frames.
+            scene is kept, so keep them together: :class:`TrainingOrder`). None: whole frames.
     """
 
     def __init__(self, models: list[ObjectModel], fragments: list[Fragments], num_samples: int = 1000,
@@ -198,21 +198,44 @@ class SyntheticScenes(_GTDataset):
         return out
 
 
-class SceneGroupedSampler(Sampler[int]):
-    """Shuffles whole groups of ``group`` consecutive indices (the windows of one scene of
-    :class:`SyntheticScenes`), a new order every epoch, so that one render serves a group."""
+class TrainingOrder(Sampler[int]):
+    """The order of the training samples: a shuffle that is a function of (seed, epoch), with whole groups of
+    ``group`` consecutive indices kept together (the windows of one scene of :class:`SyntheticScenes`, so that one
+    render serves a group).
 
-    def __init__(self, num_samples: int, group: int, seed: int = 0):
-        self.num_samples, self.group, self.seed, self.epoch = int(num_samples), int(group), int(seed), 0
+    Lightning sets the epoch (``set_epoch``); each pass also moves on to the next epoch by itself, for use outside
+    Lightning. :meth:`start_at` makes the next pass begin ``skip`` samples into an epoch's order: that is how a
+    training resumed from a mid-epoch checkpoint goes on with the samples it had not seen
+    (:meth:`EposDataModule.train_dataloader`) instead of the epoch's first ones again. The length stays the epoch's,
+    as Lightning counts the epoch's batches from its checkpoint on.
+    """
+
+    def __init__(self, num_samples: int, group: int = 1, seed: int = 0):
+        self.num_samples, self.group, self.seed = int(num_samples), max(1, int(group)), int(seed)
+        self.epoch, self._skip = 0, 0
 
     def __len__(self) -> int:
         return self.num_samples
 
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def start_at(self, epoch: int, skip: int) -> None:
+        """The next pass is epoch ``epoch`` without its first ``skip`` samples."""
+        if not 0 <= skip <= self.num_samples:
+            raise ValueError(f"skip: expected 0..{self.num_samples} samples, got {skip}")
+        self.epoch, self._skip = int(epoch), int(skip)
+
+    def order(self, epoch: int) -> list[int]:
+        """Every index once, in epoch ``epoch``'s order."""
+        g = torch.Generator().manual_seed(self.seed + epoch)
+        groups = torch.randperm(-(-self.num_samples // self.group), generator=g).tolist()
+        return [i for k in groups for i in range(k * self.group, min((k + 1) * self.group, self.num_samples))]
+
     def __iter__(self):
-        g = torch.Generator().manual_seed(self.seed + self.epoch)
-        self.epoch += 1
-        for k in torch.randperm(-(-self.num_samples // self.group), generator=g).tolist():
-            yield from range(k * self.group, min((k + 1) * self.group, self.num_samples))
+        order = self.order(self.epoch)[self._skip:]
+        self.epoch, self._skip = self.epoch + 1, 0
+        return iter(order)
 
 
 def resize_image_and_K(rgb: np.ndarray, K: np.ndarray, width: int, height: int, where: str

@@ -232,10 +232,10 @@ def test_crop_windows_are_slices_of_the_whole_scene(objects, monkeypatch):
         SyntheticScenes(models, frags, width=160, height=120, crop=(62, 48))
 
 
-def test_scene_grouped_sampler_keeps_windows_together():
-    from epos_lightning.data.datasets import SceneGroupedSampler
+def test_training_order_keeps_windows_together_and_resumes_mid_epoch():
+    from epos_lightning.data.datasets import TrainingOrder
 
-    sampler = SceneGroupedSampler(10, 3, seed=1)
+    sampler = TrainingOrder(10, 3, seed=1)
     first, second = list(sampler), list(sampler)
     for order in (first, second):
         assert sorted(order) == list(range(10))
@@ -244,6 +244,14 @@ def test_scene_grouped_sampler_keeps_windows_together():
             i = order.index(k)
             assert order[i:i + min(3, 10 - k)] == list(range(k, min(k + 3, 10)))
     assert first != second  # a new order every epoch
+    sampler.set_epoch(0)
+    assert list(sampler) == first  # the order is the seed's and the epoch's
+    sampler.start_at(1, 4)
+    assert len(sampler) == 10 and list(sampler) == second[4:]  # the rest of epoch 1, then epoch 2 whole
+    assert list(sampler) == TrainingOrder(10, 3, seed=1).order(2)
+    assert sorted(TrainingOrder(7, seed=3)) == list(range(7))  # single samples: a permutation
+    with pytest.raises(ValueError, match="skip"):
+        sampler.start_at(0, 11)
 
 
 def test_datamodule_train_crop(tmp_path):
