@@ -4,6 +4,7 @@ from its checkpoint, links object/fragment counts from the data, rejects bad set
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -68,7 +69,10 @@ def test_a_resumed_fit_goes_on_with_the_samples_it_had_not_seen(tmp_path):
     whole, _ = fit("whole", 5)
     assert sorted(i for _, i in whole[:6]) == list(range(6)) and whole[6:] != whole[:4]  # epochs 0 and 1
     first, ckpt = fit("first", 2)
-    second, ckpt = fit("second", 4, ckpt)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        second, ckpt = fit("second", 4, ckpt)
+    assert not [w for w in caught if "not resumable" in str(w.message)]  # Lightning's warning does not apply
     third, _ = fit("third", 5, ckpt)
     assert first == whole[:4] and second == whole[4:8] and third == whole[8:10]
 

@@ -11,6 +11,7 @@ This and ``lit/`` are the only places outside ``cli.py`` that import lightning.
 from __future__ import annotations
 
 import hashlib
+import warnings
 from functools import cached_property
 from pathlib import Path
 
@@ -243,6 +244,8 @@ class EposDataModule(L.LightningDataModule):
             done = trainer.global_step * trainer.accumulate_grad_batches - trainer.current_epoch * batches_per_epoch
             if 0 < done < batches_per_epoch:
                 loader.sampler.start_at(trainer.current_epoch, done * per_rank)
+                # Lightning warns next that the loader "is not resumable" (it does not know this sampler): it is
+                warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before")
         return loader
 
     def val_dataloader(self) -> DataLoader | list:
