@@ -233,17 +233,17 @@ class EposDataModule(L.LightningDataModule):
         """The training loader. Resumed from a mid-epoch checkpoint (``epos fit --ckpt_path``), it goes on with the
         epoch's samples that were not seen before it (Lightning restarts a loader at its first batch and only warns
         that it "is not resumable"): the order is a function of the seed and the epoch, and the steps done tell
-        where in it the run stopped. Under DDP the samples that remain are shared among the ranks as before."""
+        where in it the run stopped. With several processes (DDP) a resumed run starts its epoch over, as Lightning
+        does: its sampler wrapper shares the whole of an epoch's order among the ranks."""
         if self.train_set is None:
             self.setup("fit")
         loader = self._loader(self.train_set, shuffle=True)
         trainer = self.trainer
-        if trainer is not None and isinstance(loader.sampler, TrainingOrder):
-            per_rank = self.batch_size * trainer.world_size  # samples of the order per optimiser step and rank
-            batches_per_epoch = len(loader.sampler) // per_rank
+        if trainer is not None and trainer.world_size == 1 and isinstance(loader.sampler, TrainingOrder):
+            batches_per_epoch = len(loader.sampler) // self.batch_size
             done = trainer.global_step * trainer.accumulate_grad_batches - trainer.current_epoch * batches_per_epoch
             if 0 < done < batches_per_epoch:
-                loader.sampler.start_at(trainer.current_epoch, done * per_rank)
+                loader.sampler.start_at(trainer.current_epoch, done * self.batch_size)
                 # Lightning warns next that the loader "is not resumable" (it does not know this sampler): it is
                 warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before")
         return loader
