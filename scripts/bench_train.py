@@ -248,7 +248,7 @@ def _precision_loop(args) -> None:
     for r in range(args.precision_loop):
         for precision, got in rates.items():
             ips, per_step, _ = _demo_config_throughput(args.demo_config, args.demo_config_steps,
-                                                       ["--trainer.precision", precision])
+                                                       ("--trainer.precision", precision))
             got.append(ips)
             print(f"round {r + 1}, {precision}: {ips:.2f} images/s ({per_step:.3f} s/step)", flush=True)
     fp32, bf16 = (_median(v) for v in rates.values())
@@ -257,7 +257,7 @@ def _precision_loop(args) -> None:
           f"images/s {bf16 / fp32:.3f}")
 
 
-def _demo_config_throughput(config: str, steps: int, extra: list[str] = ()) -> tuple[float, float, int]:
+def _demo_config_throughput(config: str, steps: int, extra: tuple[str, ...] = ()) -> tuple[float, float, int]:
     import tempfile
 
     from lightning.pytorch import Callback

@@ -119,16 +119,18 @@ def main(argv: list[str] | None = None) -> int:
     digest = settings_digest(Path(a.config).read_text(), extra, a.first_step, a.horizon_steps)
     state = read_json(state_path) if state_path.is_file() else None
     ckpt_dir = out / "checkpoints"
-    resume = None
+    resume, resumed_step, trained_s = None, 0, 0.0
     if state is not None:
         if not a.resume:
             p.error(f"--out: {out} holds a learning curve already; --resume extends it, or choose another --out")
         if state["digest"] != digest:
             p.error(f"--resume: the run in {out} was made with other settings (config {state['config']}, "
                     f"arguments {state['extra']}, first step {state['first_step']}, horizon {state['horizon']})")
-        found = [(read_json(j)["step"], j.with_suffix(".ckpt")) for j in ckpt_dir.glob("*.json")
-                 if j.with_suffix(".ckpt").is_file()]
-        resume = max(found)[1] if found else None
+        found = {j.with_suffix(".ckpt"): read_json(j) for j in ckpt_dir.glob("*.json")
+                 if j.with_suffix(".ckpt").is_file()}
+        if found:
+            resume = max(found, key=lambda c: (found[c]["step"], c))  # a tie: the step_ checkpoint, as before
+            resumed_step, trained_s = found[resume]["step"], found[resume]["train_seconds"]
     elif a.resume:
         p.error(f"--resume: no learning curve in {out} to extend")
     out.mkdir(parents=True, exist_ok=True)
@@ -140,12 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     BopDataset(dataset, "test")  # refuses a broken dataset before any training
 
     steps = curve_steps(a.first_step, a.horizon_steps)
-    done_info = read_json(resume.with_suffix(".json")) if resume else {"step": 0, "train_seconds": 0.0}
-    if a.until_step is not None and a.until_step <= done_info["step"]:
-        p.error(f"--until-step: the run in {out} is at step {done_info['step']} already")
+    if a.until_step is not None and a.until_step <= resumed_step:
+        p.error(f"--until-step: the run in {out} is at step {resumed_step} already")
     if a.budget_minutes > 0:
-        train_for(a.config, out, extra, 60.0 * a.budget_minutes, a.horizon_steps, steps, resume,
-                  done_info["train_seconds"], a.save_minutes, stop_step=a.until_step)
+        train_for(a.config, out, extra, 60.0 * a.budget_minutes, a.horizon_steps, steps, resume, trained_s,
+                  a.save_minutes, stop_step=a.until_step)
     csv_path = out / "learning_curve.csv"
     rows = read_rows(csv_path)
     done = {r["step"] for r in rows}

@@ -61,7 +61,7 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
             assert 0.0 <= float(r[k]) <= 1.0, k
     with Image.open(out / "learning_curve.png") as im:
         assert im.width > 500 and im.height > 300
-    # The second sitting started from the first one's last step, not from scratch.
+    # Each later sitting started from the step where the one before stopped, not from scratch.
     versions = sorted((out / "lightning").iterdir())
     assert len(versions) == 3
     for version, start in zip(versions[1:], (stopped, mid)):

@@ -239,7 +239,7 @@ class EposDataModule(L.LightningDataModule):
             self.setup("fit")
         loader = self._loader(self.train_set, shuffle=True)
         trainer = self.trainer
-        if trainer is not None and trainer.world_size == 1 and isinstance(loader.sampler, TrainingOrder):
+        if trainer is not None and trainer.world_size == 1:  # _loader's sampler is a TrainingOrder
             batches_per_epoch = len(loader.sampler) // self.batch_size
             done = trainer.global_step * trainer.accumulate_grad_batches - trainer.current_epoch * batches_per_epoch
             if 0 < done < batches_per_epoch:
