@@ -7,8 +7,7 @@
 # scripts/fitter_study.py measured AR 11.8 -> 14.2 on the 20-minute checkpoint of 2026-12-20 from up to 1200 to up
 # to 3600 more (README, "The fitter's side"). The scenes follow from the objects and the camera: each object is
 # placed where its diameter spans 20-50 % of the image height (data.object_size; the test set: 20-40 %), not at
-# fixed distances. Batch-norm statistics stay those of ImageNet (freeze_bn, the paper's setting): with 4 images a
-# step, trained statistics segmented the objects far later (8-minute screening, README "Learning efficiency").
+# fixed distances.
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -40,7 +39,7 @@ trainer:
 model:
   backbone: efficientnet_lite0
   backbone_weights: imagenet
-  freeze_bn: true
+  freeze_bn: false
   optimizer:
     class_path: torch.optim.Adam
     init_args: {lr: 0.001}
