@@ -47,7 +47,8 @@ def make_test_set(root: Path, force: bool, test_set: dict | None = None) -> bool
         print(f"[1/4] reusing the BOP test set in {root} (--rebuild-test-set writes it again)")
         return False
     ds = BopDataset(root, SPLIT)
-    print(f"[1/4] wrote a BOP test set to {root}: {len(ds.image_keys)} images, {len(ds.targets)} targets, "
+    instances = sum(t["inst_count"] for t in ds.targets)
+    print(f"[1/4] wrote a BOP test set to {root}: {len(ds.image_keys)} images, {instances} target instances, "
           f"{time.perf_counter() - t:.1f} s")
     return True
 
