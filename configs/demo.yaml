@@ -7,7 +7,9 @@
 # scripts/fitter_study.py measured AR 11.8 -> 14.2 on the 20-minute checkpoint of 2026-12-20 from up to 1200 to up
 # to 3600 more (README, "The fitter's side"). The scenes follow from the objects and the camera: each object is
 # placed where its diameter spans 20-50 % of the image height (data.object_size; the test set: 20-40 %), not at
-# fixed distances.
+# fixed distances. Each training scene holds 6-10 objects (repeated where the set has fewer): a quarter of its pixels
+# are foreground instead of 15 % with 3-6, and only those pixels teach fragments and coordinates
+# (scripts/efficiency_study.py at 20 minutes, 2026-12-21: AR 13.8 against 9.4, object IoU 73 against 43 %).
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -57,7 +59,7 @@ data:
   val_source: synthetic
   train_samples: 4000
   val_samples: 16
-  objects_per_image: [3, 6]
+  objects_per_image: [6, 10]
   object_size: [0.2, 0.5]
   batch_size: 4
   num_workers: 2
