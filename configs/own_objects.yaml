@@ -6,6 +6,8 @@
 # Each object is placed where its diameter spans 20-50 % of the shorter image side (data.object_size); set
 # data.distance_mm to the camera distances your images will show the objects at, if you know them, and
 # data.image_width/height to the aspect ratio of your camera (images are resized to this size, never cropped).
+# Each scene holds 6-10 objects (repeated where you have fewer), as in configs/demo.yaml: the fragment and
+# coordinate losses learn only from object pixels, and fuller scenes gave the demo AR 13.8 against 9.4 at 20 minutes.
 # MobileNetV3-Large DeepLabv3+ with Adam, n = 64 fragments (the paper's), 640x480: meant for one GPU; on a CPU use
 # smaller images (e.g. --data.image_width 320 --data.image_height 240) and --data.num_fragments 16.
 seed_everything: 0
@@ -51,7 +53,7 @@ data:
   val_source: synthetic
   train_samples: 100000
   val_samples: 32
-  objects_per_image: [1, 4]
+  objects_per_image: [6, 10]
   distance_mm: null
   object_size: [0.2, 0.5]
   batch_size: 8
