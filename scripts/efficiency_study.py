@@ -53,7 +53,7 @@ VARIANTS: dict[str, list[str]] = {
                                   "--model.optimizer.momentum", "0.9"],
     "lambda2 30": ["--model.lambda2", "30"],
     "lambda1 3": ["--model.lambda1", "3"],
-    "more objects, 6-10 per scene": ["--data.objects_per_image", "[6, 10]"],
+    "fewer objects, 3-6 per scene (the demo before 2026-12-21)": ["--data.objects_per_image", "[3, 6]"],
     "objects closer, 30-60 % of the image height": ["--data.object_size", "[0.3, 0.6]"],
     "no augmentation": ["--data.augment", "false"],
     "frozen stages 2": ["--model.frozen_stages", "2"],
