@@ -10,11 +10,14 @@ The two conventions that differ between OpenCV and OpenGL are handled here and n
 
 Depth and instance ids come from pyrender's segmentation pass (no multisampling, so every pixel is a point sample
 at its centre); RGB from a lit pass. GL contexts are created lazily in the process that renders (one made before a
-DataLoader fork hangs the workers) and never pickled; one context per output size.
+DataLoader fork hangs the workers) and never pickled; one context per output size. A context dropped without
+``delete()`` is freed at the start of the next frame, never by the garbage collector in the middle of one (pyrender's
+own finaliser makes the dropped context current and destroys it, which leaves the frame in flight without one).
 """
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 
@@ -57,12 +60,48 @@ class RenderOutput:
     rgb: np.ndarray | None = None
 
 
+_dropped: list = []  # (pid, offscreen renderer) that the garbage collector found unreachable, to free between frames
+
+
+@functools.cache
+def _offscreen_class(pyrender):
+    """pyrender's OffscreenRenderer, whose finaliser only queues it for :func:`_free_dropped`, and whose inner
+    renderer has none (pyrender's frees its shaders in whatever context is current; ``delete()`` frees them in
+    their own)."""
+
+    class _Inner(pyrender.renderer.Renderer):
+        def __del__(self):
+            pass
+
+    class _Offscreen(pyrender.OffscreenRenderer):
+        def _create(self):
+            super()._create()
+            self._renderer.__class__ = _Inner
+
+        def __del__(self):
+            if getattr(self, "_platform", None) is not None:  # not deleted yet
+                _dropped.append((os.getpid(), self))
+
+    return _Offscreen
+
+
+def _free_dropped() -> None:
+    """Free the queued contexts of this process (a fork's copies of its parent's are left alone)."""
+    while _dropped:
+        pid, offscreen = _dropped.pop()
+        if pid == os.getpid():
+            try:
+                offscreen.delete()
+            except Exception:
+                pass
+
+
 class _Context:
     """One pyrender OffscreenRenderer of a fixed size with its own copies of the meshes."""
 
     def __init__(self, pyrender, meshes: list[trimesh.Trimesh], width: int, height: int):
         self.pyrender = pyrender
-        self.renderer = pyrender.OffscreenRenderer(width, height)
+        self.renderer = _offscreen_class(pyrender)(width, height)
         self.meshes = [pyrender.Mesh.from_trimesh(m, smooth=False) for m in meshes]
         _fix_program_cache(self.renderer)
 
@@ -139,6 +178,7 @@ class Renderer:
         Returns depth (mm), instance ids and optionally a lit RGB image; see :class:`RenderOutput`.
         """
         K = _check_K(K)
+        _free_dropped()
         ctx = self._context(width, height)
         pr = ctx.pyrender
         scene = pr.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=(0.0, 0.0, 0.0))

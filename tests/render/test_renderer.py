@@ -126,3 +126,42 @@ def test_renderer_pickles_without_context(tmp_path):
     clone = pickle.loads(pickle.dumps(renderer))
     out = clone.render(Ks, [Instance(0, np.eye(3), np.array([0.0, 0.0, 400.0]))], W, H)
     assert (out.instance == 0).sum() > 100
+
+
+def test_a_renderer_collected_mid_render_does_not_break_another(monkeypatch):
+    """Oracle: the same render with nothing collected. A renderer dropped without ``delete()`` is freed by Python's
+    garbage collector whenever it runs, also in the middle of another renderer's frame; pyrender's own finaliser
+    then makes the dropped GL context current and destroys it, leaving no context for the frame in flight (seen in
+    CI as "Attempt to retrieve context when no valid context")."""
+    import gc
+
+    from epos_lightning.render.gl import import_pyrender
+
+    box = trimesh.creation.box(extents=(50.0, 50.0, 50.0))
+    inst = [Instance(0, np.eye(3), np.array([5.0, -3.0, 400.0]))]
+    keep = Renderer([box])
+    expected = keep.render(Ks, inst, W, H, rgb=True)
+
+    dropped = Renderer([box])
+    dropped.render(Ks, inst, W, H)
+    gc.disable()  # so that nothing frees the dropped context before the frame below is in flight
+    try:
+        platform = dropped._contexts[(W, H)].renderer._platform
+        dropped.owner = {"renderer": dropped}  # held in a cycle, as by a data module and its trainer
+        del dropped
+        primitive = import_pyrender().primitive.Primitive
+        add_to_context = primitive._add_to_context
+
+        def collect_then_add(self):  # a collection as the frame uploads its first mesh
+            gc.collect()
+            return add_to_context(self)
+
+        monkeypatch.setattr(primitive, "_add_to_context", collect_then_add)
+        fresh = Renderer([box])
+        out = fresh.render(Ks, inst, W, H, rgb=True)
+    finally:
+        gc.enable()
+    monkeypatch.undo()
+    assert np.array_equal(out.instance, expected.instance) and np.array_equal(out.rgb, expected.rgb)
+    fresh.render(Ks, inst, W, H)  # the dropped context is freed outside any frame
+    assert platform._context is None
