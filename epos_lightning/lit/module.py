@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import functools
 import math
+import re
+import warnings
 from collections.abc import Mapping
 from typing import Any, Literal
 
@@ -263,6 +265,16 @@ class EposModule(LightningModule):
     def _metric_values(self, metrics: PixelMetrics) -> dict[str, torch.Tensor | None]:
         unit = "coord_err_mm" if metrics.coord_err_mm else "coord_err_norm"
         return {"obj_iou": metrics.obj_iou, "frag_acc": metrics.frag_acc, unit: metrics.coord_err}
+
+    def on_fit_start(self) -> None:
+        """Keep Lightning quiet about the batch norms that ``freeze_bn``/``frozen_stages`` keep in eval mode on
+        purpose: its start-of-training warning counts the modules in eval mode, and when the frozen batch norms are
+        all of them, that count is silenced (any other module in eval mode still shows in a changed count)."""
+        in_eval = [m for m in self.modules() if not m.training]
+        frozen = [m for m in self.net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and not m.training]
+        if in_eval and len(in_eval) == len(frozen):
+            warnings.filterwarnings("ignore", message=re.escape(f"Found {len(in_eval)} module(s) in eval mode at "
+                                                                "the start of training"))
 
     def on_train_start(self) -> None:
         """Bind TensorBoard's HPARAMS tab to the validation metrics (the loggers' default hp_metric is off)."""

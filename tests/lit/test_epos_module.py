@@ -4,6 +4,7 @@ written), weight-decay parameter groups, the poly schedule, fragment sizes, and 
 from __future__ import annotations
 
 import glob
+import warnings
 from functools import partial
 
 import pytest
@@ -60,7 +61,10 @@ def test_fit_writes_tensorboard_scalars_and_images(tmp_path):
                       enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                       num_sanity_val_steps=0)
     data = DataLoader(RandomEposData(6), batch_size=2)  # 3 steps = one epoch, then validation
-    trainer.fit(model, train_dataloaders=data, val_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer.fit(model, train_dataloaders=data, val_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+    assert not [w for w in caught if "in eval mode" in str(w.message)]  # the frozen batch norms are meant to be
     assert trainer.global_step == 3
     assert not any(m.training for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
 
@@ -81,6 +85,18 @@ def test_fit_writes_tensorboard_scalars_and_images(tmp_path):
             assert f"{stage}/{tag}" in images, (stage, tag, images)
     assert all(torch.isfinite(torch.tensor(e.value)) for e in acc.Scalars("train/loss"))
 
+
+
+def test_a_module_left_in_eval_mode_by_mistake_is_still_reported():
+    """Oracle: Lightning's own warning. Only the frozen batch norms are silenced, not another module in eval mode."""
+    from lightning.pytorch import Trainer
+
+    model = _module(freeze_bn=True, fragment_sizes=torch.full((M, N), 12.0))
+    model.net.aspp.eval()
+    trainer = Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                      enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)
+    with pytest.warns(UserWarning, match="in eval mode at the start of training"):
+        trainer.fit(model, train_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
 
 def test_fast_dev_run_with_normalised_coordinate_error():
     from lightning.pytorch import Trainer
