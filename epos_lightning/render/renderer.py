@@ -82,6 +82,12 @@ def _offscreen_class(pyrender):
             if getattr(self, "_platform", None) is not None:  # not deleted yet
                 _dropped.append((os.getpid(), self))
 
+        def delete(self):  # pyrender's, less its full garbage collection (some 0.1 s a context in a large process)
+            self._platform.make_current()
+            self._renderer.delete()
+            self._platform.delete_context()
+            self._renderer = self._platform = None
+
     return _Offscreen
 
 
