@@ -96,10 +96,14 @@ def _free_dropped() -> None:
     while _dropped:
         pid, offscreen = _dropped.pop()
         if pid == os.getpid():
-            try:
-                offscreen.delete()
-            except Exception:
-                pass
+            _delete_quietly(offscreen)
+
+
+def _delete_quietly(offscreen) -> None:
+    try:
+        offscreen.delete()
+    except Exception:  # a context already gone (e.g. at interpreter exit) needs no freeing
+        pass
 
 
 class _Context:
@@ -112,10 +116,7 @@ class _Context:
         _fix_program_cache(self.renderer)
 
     def delete(self) -> None:
-        try:
-            self.renderer.delete()
-        except Exception:
-            pass
+        _delete_quietly(self.renderer)
 
 
 class Renderer:

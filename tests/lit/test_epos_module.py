@@ -86,7 +86,6 @@ def test_fit_writes_tensorboard_scalars_and_images(tmp_path):
     assert all(torch.isfinite(torch.tensor(e.value)) for e in acc.Scalars("train/loss"))
 
 
-
 def test_a_module_left_in_eval_mode_by_mistake_is_still_reported():
     """Oracle: Lightning's own warning. Only the frozen batch norms are silenced, not another module in eval mode."""
     from lightning.pytorch import Trainer
@@ -97,6 +96,7 @@ def test_a_module_left_in_eval_mode_by_mistake_is_still_reported():
                       enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)
     with pytest.warns(UserWarning, match="in eval mode at the start of training"):
         trainer.fit(model, train_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+
 
 def test_fast_dev_run_with_normalised_coordinate_error():
     from lightning.pytorch import Trainer
