@@ -51,12 +51,18 @@ def _save(trainer, path: Path) -> None:
 
 class CurveCheckpoints(Callback):
     """Saves ``step_XXXXXXX.ckpt`` at the curve's steps (with its training time in ``step_XXXXXXX.json``), and
-    ``resume.ckpt`` every ``save_minutes`` and at the end of training."""
+    ``resume.ckpt`` every ``save_minutes`` and when the sitting ends.
+
+    The last resume checkpoint is written at the end of the sitting's last step, where the trainer's ``Timer`` (or
+    ``stop_step``) has just asked to stop: a checkpoint written once training has ended would count the interrupted
+    epoch as finished, and the next sitting would start a new epoch from its beginning, with scenes seen before
+    instead of the epoch's unseen ones. So it must come after the ``Timer`` among the trainer's callbacks (it does
+    when appended to a built trainer, as :func:`train_for` does)."""
 
     def __init__(self, dirpath: Path, steps: list[int], save_minutes: float, stop_step: int | None = None):
         self.dirpath, self.steps, self.save_seconds = Path(dirpath), set(steps), 60.0 * save_minutes
         self.stop_step = stop_step
-        self._last_save = time.monotonic()
+        self._last_save, self._saved_step = time.monotonic(), None
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
@@ -65,18 +71,19 @@ class CurveCheckpoints(Callback):
             write_json_atomic(self.dirpath / f"step_{step:07d}.json",
                               {"step": step, "train_seconds": _train_seconds(trainer)})
         if self.stop_step is not None and step >= self.stop_step:
-            trainer.should_stop = True  # on_train_end writes the resume checkpoint
-        elif time.monotonic() - self._last_save > self.save_seconds:
+            trainer.should_stop = True
+        if trainer.should_stop or time.monotonic() - self._last_save > self.save_seconds:
             self.resume_checkpoint(trainer)
 
     def on_train_end(self, trainer, pl_module) -> None:
-        self.resume_checkpoint(trainer)
+        if self._saved_step != trainer.global_step:  # ended otherwise, e.g. at max_steps (the run's horizon)
+            self.resume_checkpoint(trainer)
 
     def resume_checkpoint(self, trainer) -> None:
         _save(trainer, self.dirpath / "resume.ckpt")
         write_json_atomic(self.dirpath / "resume.json",
                           {"step": trainer.global_step, "train_seconds": _train_seconds(trainer)})
-        self._last_save = time.monotonic()
+        self._last_save, self._saved_step = time.monotonic(), trainer.global_step
 
 
 def _hms(seconds: float) -> str:

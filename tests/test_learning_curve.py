@@ -1,6 +1,6 @@
 """``scripts/learning_curve.py`` on a tiny budget: checkpoints at doubling steps, one CSV row and one plot point each,
 later sittings (``--resume``) continue the same run where it stopped (``--until-step`` ends one at a given step),
-and mismatched settings are refused;
+with the scenes the run has not seen, and mismatched settings are refused;
 ``scripts/efficiency_study.py`` trains and scores its variants and skips those measured already."""
 
 import csv
@@ -10,6 +10,8 @@ import sys
 import pytest
 from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from epos_lightning.experiments import CurveCheckpoints
 
 pytestmark = pytest.mark.render
 
@@ -26,6 +28,9 @@ def tiny(tmp_path):
 def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script):
     lc = load_script("learning_curve")
     monkeypatch.setattr(lc, "TEST_SET", dict(lc.TEST_SET, **SMALL_TEST_SET))
+    seen = []  # the training scenes of every sitting, in order
+    monkeypatch.setattr(CurveCheckpoints, "on_train_batch_start",
+                        lambda self, trainer, module, batch, i: seen.extend(batch["im_id"].tolist()), raising=False)
     monkeypatch.setattr(sys, "argv", ["learning_curve.py"])
     out = tmp_path / "curve"
     common = ["--out", str(out), "--first-step", "1", "--horizon-steps", "32"]
@@ -53,6 +58,9 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
         rows = list(csv.DictReader(f))
     steps = [int(r["step"]) for r in rows]
     assert set(steps) >= {1, 2, 4, 8, 16, 32} and steps == sorted(set(steps)) and steps[-1] == 32
+    # Oracle: the run is one epoch of 32 steps x 2 scenes, so across the sittings (stopped by the clock, then by
+    # --until-step) each scene is seen once.
+    assert sorted(seen) == list(range(64))
     minutes = [float(r["train_minutes"]) for r in rows]
     assert minutes == sorted(minutes) and minutes[0] > 0  # one clock across both sittings
     for r in rows:

@@ -40,8 +40,6 @@ class SampleRecorder(Callback):
                            "weights_checksum": checksum, "global_step": trainer.global_step})
 
 
-
-
 class TrainingSpeed(Callback):
     """Training images per second (this rank), averaged since the start of fitting; validation time is left out.
 
