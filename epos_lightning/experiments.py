@@ -44,7 +44,7 @@ def _train_seconds(trainer) -> float:
 def _save(trainer, path: Path) -> None:
     """A checkpoint written atomically (a killed sitting leaves the previous one intact)."""
     tmp = path.with_name(path.name + ".tmp")
-    trainer.save_checkpoint(tmp)
+    trainer.save_checkpoint(tmp, weights_only=False)  # the full state: a resume point (and no log line)
     if trainer.is_global_zero:
         os.replace(tmp, path)
 
