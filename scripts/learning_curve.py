@@ -77,7 +77,11 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
     top = axes[0].secondary_xaxis("top", functions=(lambda v: v, lambda v: v))
-    top.set_ticks(x, labels=[f"{r['train_minutes']:.0f}" for r in rows], fontsize=7)
+    ticks = []  # from the last point back, those at least a factor 1.3 apart (closer labels overlap)
+    for v, r in sorted(zip(x, rows), key=lambda t: -t[0]):
+        if not ticks or ticks[-1][0] >= 1.3 * v:
+            ticks.append((v, f"{r['train_minutes']:.0f}"))
+    top.set_ticks([v for v, _ in ticks], labels=[t for _, t in ticks], fontsize=7)
     top.set_xlabel("training minutes")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
