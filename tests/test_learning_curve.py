@@ -30,7 +30,7 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
     monkeypatch.setattr(lc, "TEST_SET", dict(lc.TEST_SET, **SMALL_TEST_SET))
     seen = []  # the training scenes of every sitting, in order
     monkeypatch.setattr(CurveCheckpoints, "on_train_batch_start",
-                        lambda self, trainer, module, batch, i: seen.extend(batch["im_id"].tolist()), raising=False)
+                        lambda self, trainer, module, batch, i: seen.extend(batch["im_id"].tolist()))
     monkeypatch.setattr(sys, "argv", ["learning_curve.py"])
     out = tmp_path / "curve"
     common = ["--out", str(out), "--first-step", "1", "--horizon-steps", "32"]
@@ -62,7 +62,7 @@ def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script
     # --until-step) each scene is seen once.
     assert sorted(seen) == list(range(64))
     minutes = [float(r["train_minutes"]) for r in rows]
-    assert minutes == sorted(minutes) and minutes[0] > 0  # one clock across both sittings
+    assert minutes == sorted(minutes) and minutes[0] > 0  # one clock across the sittings
     for r in rows:
         assert int(r["images"]) == 2 * int(r["step"])
         for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc", "correct_share_median"):
