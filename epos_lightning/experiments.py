@@ -54,15 +54,15 @@ class CurveCheckpoints(Callback):
     ``resume.ckpt`` every ``save_minutes`` and when the sitting ends.
 
     The last resume checkpoint is written at the end of the sitting's last step, where the trainer's ``Timer`` (or
-    ``stop_step``) has just asked to stop: a checkpoint written once training has ended would count the interrupted
-    epoch as finished, and the next sitting would start a new epoch from its beginning, with scenes seen before
-    instead of the epoch's unseen ones. So it must come after the ``Timer`` among the trainer's callbacks (it does
-    when appended to a built trainer, as :func:`train_for` does)."""
+    ``stop_step``) has just asked to stop or ``max_steps`` is reached: a checkpoint written once training has ended
+    would count the interrupted epoch as finished, and the next sitting would start a new epoch from its beginning,
+    with scenes seen before instead of the epoch's unseen ones. So it must come after the ``Timer`` among the
+    trainer's callbacks (it does when appended to a built trainer, as :func:`train_for` does)."""
 
     def __init__(self, dirpath: Path, steps: list[int], save_minutes: float, stop_step: int | None = None):
         self.dirpath, self.steps, self.save_seconds = Path(dirpath), set(steps), 60.0 * save_minutes
         self.stop_step = stop_step
-        self._last_save, self._saved_step = time.monotonic(), None
+        self._last_save = time.monotonic()
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
@@ -72,18 +72,15 @@ class CurveCheckpoints(Callback):
                               {"step": step, "train_seconds": _train_seconds(trainer)})
         if self.stop_step is not None and step >= self.stop_step:
             trainer.should_stop = True
-        if trainer.should_stop or time.monotonic() - self._last_save > self.save_seconds:
-            self.resume_checkpoint(trainer)
-
-    def on_train_end(self, trainer, pl_module) -> None:
-        if self._saved_step != trainer.global_step:  # ended otherwise, e.g. at max_steps (the run's horizon)
+        last = trainer.should_stop or 0 <= trainer.max_steps <= step
+        if last or time.monotonic() - self._last_save > self.save_seconds:
             self.resume_checkpoint(trainer)
 
     def resume_checkpoint(self, trainer) -> None:
         _save(trainer, self.dirpath / "resume.ckpt")
         write_json_atomic(self.dirpath / "resume.json",
                           {"step": trainer.global_step, "train_seconds": _train_seconds(trainer)})
-        self._last_save, self._saved_step = time.monotonic(), trainer.global_step
+        self._last_save = time.monotonic()
 
 
 def _hms(seconds: float) -> str:

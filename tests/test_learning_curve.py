@@ -11,8 +11,6 @@ import pytest
 from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from epos_lightning.experiments import CurveCheckpoints
-
 pytestmark = pytest.mark.render
 
 SMALL_TEST_SET = dict(num_scenes=1, images_per_scene=2, width=160, height=120, distance_mm=(250.0, 400.0))
@@ -28,31 +26,38 @@ def tiny(tmp_path):
 def test_learning_curve_grows_across_sittings(tmp_path, monkeypatch, load_script):
     lc = load_script("learning_curve")
     monkeypatch.setattr(lc, "TEST_SET", dict(lc.TEST_SET, **SMALL_TEST_SET))
-    seen = []  # the training scenes of every sitting, in order
-    monkeypatch.setattr(CurveCheckpoints, "on_train_batch_start",
-                        lambda self, trainer, module, batch, i: seen.extend(batch["im_id"].tolist()))
     monkeypatch.setattr(sys, "argv", ["learning_curve.py"])
-    out = tmp_path / "curve"
+    out, rec = tmp_path / "curve", tmp_path / "samples"
     common = ["--out", str(out), "--first-step", "1", "--horizon-steps", "32"]
+    extra = [*tiny(tmp_path), "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
+             f"--trainer.callbacks.out_dir={rec}"]
+    seen = []  # the training scenes of every sitting, in order
+
+    def record_sitting():
+        seen.extend(i for _, i in json.loads((rec / "samples_rank0.json").read_text())["samples"])
+
     # A budget of a few milliseconds (the trainer's clock counts whole seconds): the first sitting stops early.
-    assert lc.main([*common, "--budget-minutes", "0.0001", *tiny(tmp_path)]) == 0
+    assert lc.main([*common, "--budget-minutes", "0.0001", *extra]) == 0
+    record_sitting()
     first = lc.read_rows(out / "learning_curve.csv")
     stopped = json.loads((out / "checkpoints" / "resume.json").read_text())["step"]
     assert 1 <= stopped < 32
     assert [r["step"] for r in first] == sorted({s for s in (1, 2, 4, 8, 16) if s <= stopped} | {stopped})
     with pytest.raises(SystemExit):  # the run exists: extending it needs --resume
-        lc.main([*common, "--budget-minutes", "1", *tiny(tmp_path)])
+        lc.main([*common, "--budget-minutes", "1", *extra])
     with pytest.raises(SystemExit):  # other settings are another run
-        lc.main([*common, "--budget-minutes", "1", "--resume", *tiny(tmp_path), "--model.optimizer.lr", "0.1"])
+        lc.main([*common, "--budget-minutes", "1", "--resume", *extra, "--model.optimizer.lr", "0.1"])
     # --until-step ends the second sitting, the horizon the third; the budget is only a bound, wide for a loaded
     # machine
     with pytest.raises(SystemExit):  # a step the run has passed already
-        lc.main([*common, "--budget-minutes", "5", "--resume", "--until-step", str(stopped), *tiny(tmp_path)])
+        lc.main([*common, "--budget-minutes", "5", "--resume", "--until-step", str(stopped), *extra])
     mid = stopped + 1
-    assert lc.main([*common, "--budget-minutes", "5", "--resume", "--until-step", str(mid), *tiny(tmp_path)]) == 0
+    assert lc.main([*common, "--budget-minutes", "5", "--resume", "--until-step", str(mid), *extra]) == 0
+    record_sitting()
     assert json.loads((out / "checkpoints" / "resume.json").read_text())["step"] == mid
     assert mid in [r["step"] for r in lc.read_rows(out / "learning_curve.csv")]
-    assert lc.main([*common, "--budget-minutes", "5", "--resume", *tiny(tmp_path)]) == 0
+    assert lc.main([*common, "--budget-minutes", "5", "--resume", *extra]) == 0
+    record_sitting()
 
     with open(out / "learning_curve.csv", newline="") as f:
         rows = list(csv.DictReader(f))
