@@ -77,6 +77,31 @@ def test_a_resumed_fit_goes_on_with_the_samples_it_had_not_seen(tmp_path):
     assert first == whole[:4] and second == whole[4:8] and third == whole[8:10]
 
 
+def test_a_fit_stopped_by_max_time_resumes_with_the_samples_it_had_not_seen(tmp_path):
+    """The demo's case: ``trainer.max_time`` ends the run mid-epoch, between validations. Its ``last.ckpt`` must
+    resume within the epoch: no sample of the epoch twice (the property of one pass over the data), and the resumed
+    run does not start on the epoch's first samples again."""
+    def fit(name, *extra, ckpt=None):
+        rec = tmp_path / name
+        args = ["fit", *tiny(tmp_path, "--data.train_samples", "400", "--trainer.val_check_interval", "1000",
+                             "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
+                             f"--trainer.callbacks.out_dir={rec}", *extra),
+                *(["--ckpt_path", str(ckpt)] if ckpt else [])]
+        cli = run_cli(args)
+        samples = [i for _, i in json.loads((rec / "samples_rank0.json").read_text())["samples"]]
+        return samples, cli.trainer, Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+
+    first, trainer, last = fit("first", "--trainer.max_steps", "150", "--trainer.max_time", "00:00:00:02")
+    steps = trainer.global_step
+    assert 0 < steps < 147, "max_time should stop this run well before max_steps; the test needs that"
+    assert torch.load(last, weights_only=False)["global_step"] == steps
+    # The Timer's elapsed time is restored with the run, so the resumed fit gets a larger max_time.
+    second, trainer, _ = fit("second", "--trainer.max_steps", str(steps + 3), "--trainer.max_time", "00:01:00:00",
+                             ckpt=last)
+    assert trainer.global_step == steps + 3 and len(second) == 6
+    assert len(set(first + second)) == len(first) + len(second), "a sample of the epoch was seen twice"
+
+
 def test_bad_settings_name_the_setting(tmp_path):
     """run_cli raises (the ``epos`` entry point prints the one line; tests/test_bad_input.py)."""
     import argparse
