@@ -83,7 +83,7 @@ def test_a_fit_stopped_by_max_time_resumes_with_the_samples_it_had_not_seen(tmp_
     run does not start on the epoch's first samples again."""
     def fit(name, *extra, ckpt=None):
         rec = tmp_path / name
-        args = ["fit", *tiny(tmp_path, "--data.train_samples", "400", "--trainer.val_check_interval", "1000",
+        args = ["fit", *tiny(tmp_path, "--data.train_samples", "2000", "--trainer.val_check_interval", "1000",
                              "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
                              f"--trainer.callbacks.out_dir={rec}", *extra),
                 *(["--ckpt_path", str(ckpt)] if ckpt else [])]
@@ -91,9 +91,9 @@ def test_a_fit_stopped_by_max_time_resumes_with_the_samples_it_had_not_seen(tmp_
         samples = [i for _, i in json.loads((rec / "samples_rank0.json").read_text())["samples"]]
         return samples, cli.trainer, Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
 
-    first, trainer, last = fit("first", "--trainer.max_steps", "150", "--trainer.max_time", "00:00:00:02")
-    steps = trainer.global_step
-    assert 0 < steps < 147, "max_time should stop this run well before max_steps; the test needs that"
+    first, trainer, last = fit("first", "--trainer.max_steps", "900", "--trainer.max_time", "00:00:00:02")
+    steps = trainer.global_step  # an epoch is 1000 steps: both runs stay within it
+    assert 0 < steps < 897, "max_time should stop this run well before max_steps; the test needs that"
     assert torch.load(last, weights_only=False)["global_step"] == steps
     # The Timer's elapsed time is restored with the run, so the resumed fit gets a larger max_time.
     second, trainer, _ = fit("second", "--trainer.max_steps", str(steps + 3), "--trainer.max_time", "00:01:00:00",
