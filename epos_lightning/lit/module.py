@@ -268,11 +268,13 @@ class EposModule(LightningModule):
 
     def on_fit_start(self) -> None:
         """Keep Lightning quiet about the batch norms that ``freeze_bn``/``frozen_stages`` keep in eval mode on
-        purpose: its start-of-training warning counts the modules in eval mode, and when the frozen batch norms are
-        all of them, that count is silenced (any other module in eval mode still shows in a changed count)."""
+        purpose: its start-of-training warning counts the modules in eval mode, and when the frozen batch norms (with
+        their submodules: timm's ``BatchNormAct2d`` holds its activation) are all of them, that count is silenced (any
+        other module in eval mode still shows in a changed count)."""
         in_eval = [m for m in self.modules() if not m.training]
-        frozen = [m for m in self.net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and not m.training]
-        if in_eval and len(in_eval) == len(frozen):
+        frozen = {id(sub) for m in self.net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)
+                  and not m.training for sub in m.modules()}
+        if in_eval and all(id(m) in frozen for m in in_eval):
             warnings.filterwarnings("ignore", message=re.escape(f"Found {len(in_eval)} module(s) in eval mode at "
                                                                 "the start of training"))
 

@@ -98,6 +98,25 @@ def test_a_module_left_in_eval_mode_by_mistake_is_still_reported():
         trainer.fit(model, train_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
 
 
+@pytest.mark.parametrize("backbone", ["mobilenet_v3_large", "efficientnet_lite0"])
+@pytest.mark.parametrize("freezing", [{"freeze_bn": True}, {"frozen_stages": 2}])
+def test_batch_norms_frozen_on_purpose_are_not_reported(backbone, freezing):
+    """Oracle: Lightning's own warning, for both backbone families (timm's BatchNormAct2d of EfficientNet-Lite holds
+    its activation, which goes to eval mode with it) and both ways of freezing."""
+    from lightning.pytorch import Trainer
+
+    model = EposModule(num_objects=M, num_fragments=N, backbone=backbone, fragment_sizes=torch.full((M, N), 12.0),
+                       **freezing)
+    assert any(not m.training for m in model.modules())  # the frozen batch norms
+    trainer = Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                      enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer.fit(model, train_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+    assert not [w for w in caught if "in eval mode" in str(w.message)]
+    assert trainer.global_step == 1
+
+
 def test_fast_dev_run_with_normalised_coordinate_error():
     from lightning.pytorch import Trainer
 
