@@ -272,8 +272,7 @@ class EposModule(LightningModule):
         their submodules: timm's ``BatchNormAct2d`` holds its activation) are all of them, that count is silenced (any
         other module in eval mode still shows in a changed count)."""
         in_eval = [m for m in self.modules() if not m.training]
-        frozen = {id(sub) for m in self.net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)
-                  and not m.training for sub in m.modules()}
+        frozen = {id(sub) for bn in self.net.frozen_batch_norms() for sub in bn.modules()}
         if in_eval and all(id(m) in frozen for m in in_eval):
             warnings.filterwarnings("ignore", message=re.escape(f"Found {len(in_eval)} module(s) in eval mode at "
                                                                 "the start of training"))

@@ -203,15 +203,17 @@ class EposNet(nn.Module):
         self.train()
 
     # -- modes -----------------------------------------------------------------------------------------------
+    def frozen_batch_norms(self) -> list[nn.Module]:
+        """The batch norms kept in eval mode while training: all with ``freeze_bn``, else the frozen stages'."""
+        scope = [self] if self.freeze_bn else list(self.backbone.stages[: self.frozen_stages])
+        return [sub for module in scope for sub in module.modules() if isinstance(sub, nn.modules.batchnorm._BatchNorm)]
+
     def train(self, mode: bool = True) -> EposNet:
-        """Set train/eval mode; frozen batch norms (all with ``freeze_bn``, else the frozen stages') stay in eval."""
+        """Set train/eval mode; the :meth:`frozen_batch_norms` stay in eval."""
         super().train(mode)
         if mode:
-            scope = [self] if self.freeze_bn else list(self.backbone.stages[: self.frozen_stages])
-            for module in scope:
-                for sub in module.modules():
-                    if isinstance(sub, nn.modules.batchnorm._BatchNorm):
-                        sub.eval()
+            for bn in self.frozen_batch_norms():
+                bn.eval()
         return self
 
     # -- trunk -----------------------------------------------------------------------------------------------
