@@ -54,17 +54,23 @@ def test_fit_logs_checkpoints_and_resumes(tmp_path):
         assert f"{'val' if sub == 'validate' else 'test'}/loss" in done.trainer.callback_metrics
 
 
+def fit_recording_samples(tmp_path, name, *extra, ckpt=None):
+    """A tiny fit that records its training samples: ([epoch, index], ...), the trainer and its ``last.ckpt``."""
+    rec = tmp_path / name
+    args = ["fit", *tiny(tmp_path, "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
+                         f"--trainer.callbacks.out_dir={rec}", *extra), *(["--ckpt_path", str(ckpt)] if ckpt else [])]
+    cli = run_cli(args)
+    samples = json.loads((rec / "samples_rank0.json").read_text())["samples"]
+    return samples, cli.trainer, Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+
+
 def test_a_resumed_fit_goes_on_with_the_samples_it_had_not_seen(tmp_path):
     """Oracle: the uninterrupted run. Stopped mid-epoch (in epochs 0 and 1 of 3 steps) and resumed, a run trains on
     the samples the uninterrupted one trains on next, not on the epoch's first ones again."""
     def fit(name, max_steps, ckpt=None):
-        rec = tmp_path / name
-        args = ["fit", *tiny(tmp_path, "--trainer.max_steps", str(max_steps), "--data.train_samples", "6",
-                             "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
-                             f"--trainer.callbacks.out_dir={rec}"), *(["--ckpt_path", str(ckpt)] if ckpt else [])]
-        cli = run_cli(args)
-        samples = json.loads((rec / "samples_rank0.json").read_text())["samples"]
-        return samples, Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+        samples, _, last = fit_recording_samples(tmp_path, name, "--trainer.max_steps", str(max_steps),
+                                                 "--data.train_samples", "6", ckpt=ckpt)
+        return samples, last
 
     whole, _ = fit("whole", 5)
     assert sorted(i for _, i in whole[:6]) == list(range(6)) and whole[6:] != whole[:4]  # epochs 0 and 1
@@ -82,14 +88,9 @@ def test_a_fit_stopped_by_max_time_resumes_with_the_samples_it_had_not_seen(tmp_
     resume within the epoch: no sample of the epoch twice (the property of one pass over the data), and the resumed
     run does not start on the epoch's first samples again."""
     def fit(name, *extra, ckpt=None):
-        rec = tmp_path / name
-        args = ["fit", *tiny(tmp_path, "--data.train_samples", "2000", "--trainer.val_check_interval", "1000",
-                             "--trainer.callbacks+=epos_lightning.lit.callbacks.SampleRecorder",
-                             f"--trainer.callbacks.out_dir={rec}", *extra),
-                *(["--ckpt_path", str(ckpt)] if ckpt else [])]
-        cli = run_cli(args)
-        samples = [i for _, i in json.loads((rec / "samples_rank0.json").read_text())["samples"]]
-        return samples, cli.trainer, Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+        samples, trainer, last = fit_recording_samples(tmp_path, name, "--data.train_samples", "2000",
+                                                       "--trainer.val_check_interval", "1000", *extra, ckpt=ckpt)
+        return [i for _, i in samples], trainer, last
 
     first, trainer, last = fit("first", "--trainer.max_steps", "900", "--trainer.max_time", "00:00:00:02")
     steps = trainer.global_step  # an epoch is 1000 steps: both runs stay within it

@@ -86,16 +86,21 @@ def test_fit_writes_tensorboard_scalars_and_images(tmp_path):
     assert all(torch.isfinite(torch.tensor(e.value)) for e in acc.Scalars("train/loss"))
 
 
-def test_a_module_left_in_eval_mode_by_mistake_is_still_reported():
-    """Oracle: Lightning's own warning. Only the frozen batch norms are silenced, not another module in eval mode."""
+def _fit_one_step(model: EposModule):
     from lightning.pytorch import Trainer
 
-    model = _module(freeze_bn=True, fragment_sizes=torch.full((M, N), 12.0))
-    model.net.aspp.eval()
     trainer = Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
                       enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)
+    trainer.fit(model, train_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+    return trainer
+
+
+def test_a_module_left_in_eval_mode_by_mistake_is_still_reported():
+    """Oracle: Lightning's own warning. Only the frozen batch norms are silenced, not another module in eval mode."""
+    model = _module(freeze_bn=True, fragment_sizes=torch.full((M, N), 12.0))
+    model.net.aspp.eval()
     with pytest.warns(UserWarning, match="in eval mode at the start of training"):
-        trainer.fit(model, train_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+        _fit_one_step(model)
 
 
 @pytest.mark.parametrize("backbone", ["mobilenet_v3_large", "efficientnet_lite0"])
@@ -103,16 +108,12 @@ def test_a_module_left_in_eval_mode_by_mistake_is_still_reported():
 def test_batch_norms_frozen_on_purpose_are_not_reported(backbone, freezing):
     """Oracle: Lightning's own warning, for both backbone families (timm's BatchNormAct2d of EfficientNet-Lite holds
     its activation, which goes to eval mode with it) and both ways of freezing."""
-    from lightning.pytorch import Trainer
-
     model = EposModule(num_objects=M, num_fragments=N, backbone=backbone, fragment_sizes=torch.full((M, N), 12.0),
                        **freezing)
     assert any(not m.training for m in model.modules())  # the frozen batch norms
-    trainer = Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
-                      enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        trainer.fit(model, train_dataloaders=DataLoader(RandomEposData(2), batch_size=2))
+        trainer = _fit_one_step(model)
     assert not [w for w in caught if "in eval mode" in str(w.message)]
     assert trainer.global_step == 1
 
