@@ -1,13 +1,17 @@
 """The fitter's side of a trained network: AR against the hypothesis budget and the correspondence settings.
 
     python scripts/fitter_study.py --ckpt CKPT [--config configs/demo.yaml] [--out outputs/fitter_study]
-                                   [--dataset DIR] [--only NAME [NAME ...]] [--list] [-- extra epos arguments]
+                                   [--dataset DIR] [--only NAME [NAME ...]] [--seeds N] [--list]
+                                   [-- extra epos arguments]
 
 One checkpoint, scored on the demo's test set (or ``--dataset``) with each variant's inference settings
 (:data:`VARIANTS`: the fitter's ``max_iterations``, adaptive termination, tau_a, tau_b, the cap on
 correspondences per (image, object), confidence-ordered sampling), by BOP19 AR, AR_VSD, AR_MSSD, AR_MSPD and the
 fitting seconds per image. The network's outputs are the same in every variant; only what is done with them
-changes. Writes ``OUT/fitter_study.csv`` and prints the table.
+changes. ``--seeds N`` scores each variant with the fitter seeds 0..N-1 (``model.fit.seed``): on a test set of a
+few dozen targets the sampler's luck alone moves AR by points, and only differences beyond that spread are the
+setting's. Writes ``OUT/fitter_study.csv`` (one row per variant and seed) and prints the table (per variant: the
+mean over the seeds, and AR's lowest and highest).
 """
 
 from __future__ import annotations
@@ -47,7 +51,26 @@ VARIANTS: dict[str, list[str]] = {
     "no cap": ["--model.pose_max_correspondences", "null"],
     "confidence-ordered sampling": ["--model.fit.sampler", "confidence_ordered"],
 }
-COLUMNS = ["variant", "arguments", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "correct_share_median", "fit_s_per_image"]
+COLUMNS = ["variant", "arguments", "seed", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "correct_share_median",
+           "fit_s_per_image"]
+
+
+def _mean(rows: list[dict], key: str) -> str:
+    vals = [float(r[key]) for r in rows if r[key] != "n/a"]
+    return format_value(sum(vals) / len(vals)) if vals else "n/a"
+
+
+def summary_table(rows: list[dict]) -> str:
+    """Markdown table of the rows' means per variant (in their order), with AR's lowest and highest over seeds."""
+    scores = COLUMNS[3:]
+    lines = ["| variant | seeds | " + " | ".join(scores) + " | ar lowest | ar highest |",
+             "|---|" + "---:|" * (len(scores) + 3)]
+    for name in dict.fromkeys(r["variant"] for r in rows):
+        mine = [r for r in rows if r["variant"] == name]
+        ars = [float(r["ar"]) for r in mine if r["ar"] != "n/a"]
+        low, high = (format_value(min(ars)), format_value(max(ars))) if ars else ("n/a", "n/a")
+        lines.append(f"| {name} | {len(mine)} | " + " | ".join(_mean(mine, k) for k in scores) + f" | {low} | {high} |")
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", type=Path, default=None,
                    help="a BOP dataset with a 'test' split (default: the demo's test set, written to OUT)")
     p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run these variants only")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="score each variant with the fitter seeds 0..N-1 (overrides model.fit.seed; default 1)")
     p.add_argument("--list", action="store_true", help="print the variants and exit")
     a = p.parse_args(own)
     if a.list:
@@ -73,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in a.only or [] if n not in VARIANTS]
     if unknown:
         p.error(f"--only: unknown variants {unknown} (see --list)")
+    if a.seeds < 1:
+        p.error(f"--seeds: expected >= 1, got {a.seeds}")
     if a.dataset is not None and not (a.dataset / "test").is_dir():
         p.error(f"--dataset: {a.dataset / 'test'}: no such folder (a BOP dataset with a 'test' split)")
     sys.argv[1:] = []  # LightningCLI gets its arguments from us
@@ -83,16 +110,16 @@ def main(argv: list[str] | None = None) -> int:
         ensure_bop_dataset(dataset, procedural_objects(), **TEST_SET)
     rows = []
     for name in a.only or list(VARIANTS):
-        args = [*extra, *VARIANTS[name]]
-        print(f"=== {name}: {shlex.join(args) or '(the config as it is)'}", flush=True)
-        r = score_checkpoints(a.config, args, dataset, [(0, a.ckpt, 0.0)])[0]
-        rows.append({"variant": name, "arguments": shlex.join(VARIANTS[name]),
-                     **{k: format_value(r[k]) for k in COLUMNS[2:]}})
-        write_csv_atomic(out / "fitter_study.csv", COLUMNS, rows)
-    print(f"checkpoint {a.ckpt}, {dataset / 'test'}")
-    print("| variant | " + " | ".join(COLUMNS[2:]) + " |\n|---|" + "---:|" * (len(COLUMNS) - 2))
-    for r in rows:
-        print(f"| {r['variant']} | " + " | ".join(r[k] for k in COLUMNS[2:]) + " |")
+        for seed in range(a.seeds):
+            args = [*extra, *VARIANTS[name], "--model.fit.seed", str(seed)]
+            print(f"=== {name}, fitter seed {seed}: {shlex.join(VARIANTS[name]) or '(the config as it is)'}",
+                  flush=True)
+            r = score_checkpoints(a.config, args, dataset, [(0, a.ckpt, 0.0)])[0]
+            rows.append({"variant": name, "arguments": shlex.join(VARIANTS[name]), "seed": str(seed),
+                         **{k: format_value(r[k]) for k in COLUMNS[3:]}})
+            write_csv_atomic(out / "fitter_study.csv", COLUMNS, rows)
+    print(f"checkpoint {a.ckpt}, {dataset / 'test'}, fitter seeds 0..{a.seeds - 1}")
+    print(summary_table(rows))
     print(f"wrote {out / 'fitter_study.csv'}")
     return 0
 

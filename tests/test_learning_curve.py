@@ -1,7 +1,8 @@
 """``scripts/learning_curve.py`` on a tiny budget: checkpoints at doubling steps, one CSV row and one plot point each,
 later sittings (``--resume``) continue the same run where it stopped (``--until-step`` ends one at a given step),
 with the scenes the run has not seen, and mismatched settings are refused;
-``scripts/efficiency_study.py`` trains and scores its variants and skips those measured already."""
+``scripts/efficiency_study.py`` trains and scores its variants and skips those measured already;
+``scripts/fitter_study.py`` scores a checkpoint per variant and fitter seed."""
 
 import csv
 import json
@@ -98,3 +99,37 @@ def test_efficiency_study_runs_and_skips_measured_variants(tmp_path, monkeypatch
     assert capsys.readouterr().out.count("measured already") == 2
     with pytest.raises(SystemExit):
         study.main(["--out", str(out), "--only", "nonexistent"])
+
+
+def test_fitter_study_scores_each_variant_per_seed(tmp_path, monkeypatch, capsys, load_script):
+    from epos_lightning.experiments import train_for
+
+    study = load_script("fitter_study")
+    monkeypatch.setattr(study, "TEST_SET", dict(study.TEST_SET, **SMALL_TEST_SET))
+    monkeypatch.setattr(sys, "argv", ["fitter_study.py"])
+    extra = tiny(tmp_path)[1:]
+    ckpt = train_for(str(study.ROOT / "configs" / "demo.yaml"), tmp_path / "run", extra, 3.0, 1000)
+    out = tmp_path / "fit"
+    only = ["config", "400 iterations, fixed"]
+    assert study.main(["--ckpt", str(ckpt), "--out", str(out), "--seeds", "2", "--only", *only, "--", *extra]) == 0
+    printed = capsys.readouterr().out
+    with open(out / "fitter_study.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["variant"], r["seed"]) for r in rows] == [(v, s) for v in only for s in ("0", "1")]
+    for r in rows:
+        assert 0.0 <= float(r["ar"]) <= 1.0 and float(r["fit_s_per_image"]) > 0
+    # The summary line of a variant: the mean over its seeds, and its lowest and highest AR.
+    ars = [float(r["ar"]) for r in rows if r["variant"] == "config"]
+    line = next(ln for ln in printed.splitlines() if ln.startswith("| config |"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[1] == "2" and float(cells[2]) == pytest.approx(sum(ars) / 2, abs=1e-4)
+    assert (float(cells[-2]), float(cells[-1])) == (min(ars), max(ars))
+    # A seed is a fixed sampler: scoring seed 0 again gives the same poses and scores.
+    again = tmp_path / "again"
+    assert study.main(["--ckpt", str(ckpt), "--out", str(again), "--only", "config", "--", *extra]) == 0
+    with open(again / "fitter_study.csv", newline="") as f:
+        (row,) = list(csv.DictReader(f))
+    keys = ("ar", "ar_mssd", "ar_mspd", "correct_share_median")
+    assert [row[k] for k in keys] == [rows[0][k] for k in keys]
+    with pytest.raises(SystemExit):
+        study.main(["--ckpt", str(ckpt), "--seeds", "0"])
