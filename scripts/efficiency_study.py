@@ -58,7 +58,6 @@ VARIANTS: dict[str, list[str]] = {
     "objects closer, 30-60 % of the image height": ["--data.object_size", "[0.3, 0.6]"],
     "no augmentation": ["--data.augment", "false"],
     "frozen stages 2": ["--model.frozen_stages", "2"],
-    "frozen stages 2, lambda1 3": ["--model.frozen_stages", "2", "--model.lambda1", "3"],
     "efficientnet_lite1": ["--model.backbone", "efficientnet_lite1"],
     "efficientnet_lite2": ["--model.backbone", "efficientnet_lite2"],
     "output stride 8": ["--model.output_stride", "8"],
