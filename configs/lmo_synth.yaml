@@ -31,10 +31,7 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        save_last: true
-        save_top_k: 0
+    - class_path: epos_lightning.lit.callbacks.LastCheckpoint  # last.ckpt: the final step's weights
 model:
   backbone: efficientnet_lite0
   backbone_weights: imagenet

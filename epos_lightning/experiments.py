@@ -10,7 +10,6 @@ scoring is ``eval``'s.
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from lightning.pytorch.callbacks import Timer
 from epos_lightning.cli import run_cli
 from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
 from epos_lightning.inference.breakdown import Breakdown, breakdown_rows, load_weights
+from epos_lightning.lit.callbacks import is_last_step, save_checkpoint_atomically
 from epos_lightning.utils import write_json_atomic
 
 #: The columns of a scored checkpoint.
@@ -41,14 +41,6 @@ def _train_seconds(trainer) -> float:
     return float(timer.time_elapsed("train")) if timer is not None else float("nan")
 
 
-def _save(trainer, path: Path) -> None:
-    """A checkpoint written atomically (a killed sitting leaves the previous one intact)."""
-    tmp = path.with_name(path.name + ".tmp")
-    trainer.save_checkpoint(tmp, weights_only=False)  # the full state: a resume point (and no log line)
-    if trainer.is_global_zero:
-        os.replace(tmp, path)
-
-
 class CurveCheckpoints(Callback):
     """Saves ``step_XXXXXXX.ckpt`` at the curve's steps (with its training time in ``step_XXXXXXX.json``), and
     ``resume.ckpt`` every ``save_minutes`` and when the sitting ends.
@@ -67,17 +59,16 @@ class CurveCheckpoints(Callback):
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
         if step in self.steps:
-            _save(trainer, self.dirpath / f"step_{step:07d}.ckpt")
+            save_checkpoint_atomically(trainer, self.dirpath / f"step_{step:07d}.ckpt")
             write_json_atomic(self.dirpath / f"step_{step:07d}.json",
                               {"step": step, "train_seconds": _train_seconds(trainer)})
         if self.stop_step is not None and step >= self.stop_step:
             trainer.should_stop = True
-        last = trainer.should_stop or 0 <= trainer.max_steps <= step
-        if last or time.monotonic() - self._last_save > self.save_seconds:
+        if is_last_step(trainer) or time.monotonic() - self._last_save > self.save_seconds:
             self.resume_checkpoint(trainer)
 
     def resume_checkpoint(self, trainer) -> None:
-        _save(trainer, self.dirpath / "resume.ckpt")
+        save_checkpoint_atomically(trainer, self.dirpath / "resume.ckpt")
         write_json_atomic(self.dirpath / "resume.json",
                           {"step": trainer.global_step, "train_seconds": _train_seconds(trainer)})
         self._last_save = time.monotonic()

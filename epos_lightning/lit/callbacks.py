@@ -5,18 +5,22 @@
 ``BopResultsWriter`` turns ``epos predict`` into a BOP19 results CSV and a PNG grid of pose overlays.
 ``TrainingSpeed`` logs training images per second over the whole run, data loading included and validation
 excluded (Lightning's ``ThroughputMonitor`` reports windowed rates and takes a Python callable, which a YAML
-config cannot give).
+config cannot give). ``LastCheckpoint`` writes ``last.ckpt`` at the run's final step: Lightning's
+``ModelCheckpoint(save_last=True)`` writes it only where its top-k saves, at a validation that improved the
+monitored value, so a run stopped by ``trainer.max_time`` between validations (or whose last validation did not
+improve) left the weights of an earlier step there.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from lightning.pytorch import Callback
-from lightning.pytorch.callbacks import BasePredictionWriter
+from lightning.pytorch.callbacks import BasePredictionWriter, Checkpoint
 
 from epos_lightning.bop.results import PoseEstimate, result_filename, write_results_csv
 from epos_lightning.utils import write_json_atomic
@@ -79,6 +83,63 @@ class TrainingSpeed(Callback):
 
     def on_train_end(self, trainer, pl_module) -> None:
         self._pause()
+
+
+def save_checkpoint_atomically(trainer, path: Path) -> None:
+    """The trainer's full state (a resume point) in ``path``, written atomically: a killed run leaves the previous
+    file intact. Every rank calls it (``trainer.save_checkpoint`` synchronises them); rank 0 writes."""
+    tmp = path.with_name(path.name + ".tmp")
+    trainer.save_checkpoint(tmp, weights_only=False)
+    if trainer.is_global_zero:
+        os.replace(tmp, path)
+
+
+def is_last_step(trainer) -> bool:
+    """Whether the step that just ended is the run's last: a callback (the ``Timer`` of ``max_time``, an early
+    stop) asked to stop, ``max_steps`` is reached, or it ends the last epoch. Callbacks that run after those
+    which stop a run see it; a ``Checkpoint`` subclass does (Lightning runs them last)."""
+    epochs = trainer.max_epochs
+    last_epoch = epochs is not None and epochs >= 0 and trainer.current_epoch + 1 >= epochs
+    return bool(trainer.should_stop or 0 <= trainer.max_steps <= trainer.global_step
+                or (last_epoch and trainer.is_last_batch))
+
+
+class LastCheckpoint(Checkpoint):
+    """``last.ckpt`` in ``dirpath`` (default: ``checkpoints`` in the trainer's log dir, where ``ModelCheckpoint``
+    writes) at the end of the run's last training step, and after each validation while fitting (a resume point
+    for an interrupted run). Written at the step, not once fitting has ended, so that resuming continues the
+    interrupted epoch where it stopped; should fitting end without such a step, it is written then."""
+
+    def __init__(self, dirpath: str | None = None, filename: str = "last.ckpt"):
+        self.dirpath = Path(dirpath) if dirpath else None
+        self.filename = filename
+        self._saved_step: int | None = None
+
+    @property
+    def path(self) -> Path:
+        return self.dirpath / self.filename
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if self.dirpath is None:
+            self.dirpath = Path(trainer.log_dir or trainer.default_root_dir) / "checkpoints"
+
+    def _save(self, trainer) -> None:
+        if trainer.is_global_zero:
+            self.dirpath.mkdir(parents=True, exist_ok=True)
+        save_checkpoint_atomically(trainer, self.path)
+        self._saved_step = trainer.global_step
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if is_last_step(trainer):
+            self._save(trainer)
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if trainer.state.fn == "fit" and not trainer.sanity_checking and self._saved_step != trainer.global_step:
+            self._save(trainer)
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        if self._saved_step != trainer.global_step:
+            self._save(trainer)
 
 
 class BopResultsWriter(BasePredictionWriter):

@@ -1,14 +1,16 @@
 """The training callbacks on a toy module: TrainingSpeed counts every training image and leaves validation time
-out; SampleRecorder writes the samples seen and the weights' checksum."""
+out; SampleRecorder writes the samples seen and the weights' checksum; LastCheckpoint holds the run's final step
+(oracle: the trainer's step and the module's weights when fitting ends) and resumes mid-epoch."""
 
 import json
 import time
 
 import torch
 from lightning.pytorch import LightningModule, Trainer
+from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader, Dataset
 
-from epos_lightning.lit.callbacks import SampleRecorder, TrainingSpeed
+from epos_lightning.lit.callbacks import LastCheckpoint, SampleRecorder, TrainingSpeed
 
 VAL_SLEEP_S = 0.3
 
@@ -62,3 +64,51 @@ def test_sample_recorder_writes_samples_and_checksum(tmp_path):
     assert data["samples"] == [[1, i] for i in range(12)] and data["global_step"] == 4
     assert data["rank"] == 0 and data["world_size"] == 1
     assert abs(data["weights_checksum"] - float(module.w.detach().double().sum())) < 1e-12
+
+
+class _Worse(_Toy):
+    """Trains ``step_s`` per step; its validation loss rises, so ModelCheckpoint's top-k keeps the first one."""
+
+    def __init__(self, step_s=0.0):
+        super().__init__()
+        self.step_s, self.seen = step_s, []
+
+    def training_step(self, batch, batch_idx):
+        time.sleep(self.step_s)
+        self.seen += batch["im_id"].tolist()
+        return super().training_step(batch, batch_idx)
+
+    def validation_step(self, batch, batch_idx):
+        self.log("val/loss", float(self.global_step), batch_size=1)
+
+
+def _last_run(tmp_path, module, ckpt_path=None, **trainer_args):
+    trainer = Trainer(callbacks=[ModelCheckpoint(monitor="val/loss", save_top_k=1, save_last=False),
+                                 LastCheckpoint()], logger=False, enable_progress_bar=False,
+                      enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path,
+                      **trainer_args)
+    trainer.fit(module, DataLoader(_Images(), batch_size=1), DataLoader(_Images(), batch_size=3),
+                ckpt_path=ckpt_path)
+    return trainer, torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+
+
+def test_last_checkpoint_holds_the_final_step_when_max_time_stops_the_run(tmp_path):
+    # 12 steps of 0.15 s, validation every 5, max_time 1 s: the Timer stops the run between validations.
+    module = _Worse(step_s=0.15)
+    trainer, ckpt = _last_run(tmp_path, module, max_epochs=1, max_time={"seconds": 1}, val_check_interval=5)
+    assert 5 < trainer.global_step < 12 and trainer.global_step % 5  # stopped by the clock, after a validation
+    assert ckpt["global_step"] == trainer.global_step
+    assert torch.equal(ckpt["state_dict"]["w"], module.w.detach())  # the final weights, not the last validation's
+    # Resumed, the run finishes its epoch: the steps it had left (a checkpoint that counted the epoch as done would
+    # train none; a plain DataLoader starts its order again, the data module's TrainingOrder resumes it).
+    again = _Worse()
+    _last_run(tmp_path / "again", again, max_epochs=1, val_check_interval=5, ckpt_path=tmp_path / "checkpoints"
+              / "last.ckpt")
+    assert len(again.seen) == 12 - trainer.global_step
+
+
+def test_last_checkpoint_holds_the_final_step_when_the_epochs_end(tmp_path):
+    module = _Worse()
+    trainer, ckpt = _last_run(tmp_path, module, max_epochs=2, val_check_interval=5)
+    assert trainer.global_step == 24 and ckpt["global_step"] == 24
+    assert torch.equal(ckpt["state_dict"]["w"], module.w.detach())
