@@ -1,7 +1,9 @@
 # The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ (separable
 # ASPP and decoder) on an ImageNet-pretrained EfficientNet-Lite0 (output stride 16; the weights come with the
-# `pretrained` extra), CPU. `make demo` trains it within 20 minutes on 2 cores (max_time is the hard cap: on a slow
-# day it stops before max_steps); one epoch is the whole run (train_samples = max_steps * batch_size). The fitter
+# `pretrained` extra), CPU. `make demo` trains it for 20 minutes on 2 cores: max_time is the budget, and the
+# learning rate decays to 0 at it (model.decay_by_time), so a slow machine trains fewer steps of the same schedule
+# and a fast one uses all its time; max_steps (1500) is only a cap, above the fastest 20 minutes measured (1414
+# steps). One epoch is the whole run (train_samples = max_steps * batch_size). The fitter
 # draws the paper's 400 hypotheses per instance and, where the best pose so far explains few correspondences, up to
 # 3600 more (fit_poses' adaptive extra_iterations): at this stage of training few correspondences are correct, and
 # scripts/fitter_study.py measured AR 11.8 -> 14.2 on the 20-minute checkpoint of 2026-12-20 from up to 1200 to up
@@ -14,7 +16,7 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 1000
+  max_steps: 1500
   max_time: "00:00:20:00"
   val_check_interval: 500
   check_val_every_n_epoch: null
@@ -42,6 +44,7 @@ model:
   backbone: efficientnet_lite0
   backbone_weights: imagenet
   freeze_bn: false
+  decay_by_time: true
   optimizer:
     class_path: torch.optim.Adam
     init_args: {lr: 0.001}
@@ -57,7 +60,7 @@ data:
   image_height: 240
   train_source: synthetic
   val_source: synthetic
-  train_samples: 4000
+  train_samples: 6000
   val_samples: 16
   objects_per_image: [6, 10]
   object_size: [0.2, 0.5]

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import torch
+from lightning.pytorch.callbacks import Timer
 
 from epos_lightning.bop import BopDataset, read_results_csv
 from epos_lightning.bop.io import write_image
@@ -53,6 +54,13 @@ def make_test_set(root: Path, force: bool, test_set: dict | None = None) -> bool
     return True
 
 
+def _max_time_s(trainer) -> float | None:
+    """The trainer's ``max_time`` in seconds (its ``Timer``'s duration), None without one."""
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    remaining = timer.time_remaining("train") if timer is not None else None
+    return None if remaining is None else remaining + timer.time_elapsed("train")
+
+
 def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
     """``epos fit`` with the demo config (the CLI built with ``run=False``, then ``trainer.fit``); resumes an
     interrupted run with the same settings from its last checkpoint."""
@@ -71,7 +79,11 @@ def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
     state["partial"] = {"digest": digest, "checkpoint": str(last)}
     write_json_atomic(out / "demo_state.json", state)
     steps, batch = cli.trainer.max_steps, cli.datamodule.batch_size
-    print(f"[2/4] training {cli.model.hparams.backbone} for {steps} steps of {batch} images "
+    budget_s = _max_time_s(cli.trainer)
+    by_time = cli.model.hparams.decay_by_time and budget_s is not None
+    budget = (f"for {budget_s / 60:.1f} min (trainer.max_time; the learning rate decays to 0 there), at most "
+              f"{steps} steps" if by_time else f"for {steps} steps")
+    print(f"[2/4] training {cli.model.hparams.backbone} {budget} of {batch} images "
           f"({cli.datamodule.image_width}x{cli.datamodule.image_height}, {cli.datamodule.num_objects} objects, "
           f"{cli.datamodule.num_fragments} fragments each)" + (f", resuming {resume}" if resume else ""))
     print(f"      TensorBoard: tensorboard --logdir {out / 'lightning'}")
@@ -83,7 +95,8 @@ def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
             "train_images": speed.images if speed else None, "train_seconds": speed.seconds if speed else None,
             "stopped_early": cli.trainer.global_step < steps}
     if done["stopped_early"]:
-        print(f"      trainer.max_time reached: stopped after {done['steps']} of {steps} steps")
+        print(f"      trainer.max_time reached after {done['steps']} of at most {steps} steps"
+              + (", the learning rate decayed to 0" if by_time else ""))
     state.pop("partial", None)
     state["train"] = done
     state.pop("results", None)
