@@ -33,13 +33,13 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
-    - class_path: epos_lightning.lit.callbacks.LastCheckpoint  # last.ckpt: the final step's weights
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/loss
         mode: min
         save_top_k: 1
         filename: best-{step}
+    - class_path: epos_lightning.lit.callbacks.LastCheckpoint  # final-step last.ckpt; after ModelCheckpoint (best)
 model:
   backbone: efficientnet_lite0
   backbone_weights: imagenet

@@ -1,13 +1,14 @@
 """The paper's fragment ablation (Tab. 3) on the procedural objects: n in {1, 16, 64} surface fragments, with and
 without the regressed fragment coordinates (without: the 3D point of a correspondence is its fragment's centre).
 
-Each n trains ``configs/demo.yaml`` with ``--data.num_fragments n`` for the same budget (the demo's steps and its
-20-minute cap unless ``-- --trainer.max_steps N`` says otherwise), in ``OUT/n{n}``, reusing a finished training as
-``scripts/demo.py`` does; the config's own n reuses the model ``make demo`` trained (``--demo-out``) when its
-settings are the same. Each trained network is then evaluated on the demo's test set twice, with and without
-regression. Printed (and written to ``OUT/ablation.json`` and ``OUT/ablation.md``): AR and its three parts, AR of
-the symmetric and of the other objects (mean of per-object AR), correspondences per (image, object) estimate,
-fitting iterations per estimate, and seconds per image of the correspondences and the fitting.
+Each n trains ``configs/demo.yaml`` with ``--data.num_fragments n`` for the same budget (the demo's 20 minutes of
+training, ``trainer.max_time``, unless ``-- --trainer.max_time ...`` says otherwise), in ``OUT/n{n}``, reusing a
+finished training as ``scripts/demo.py`` does; the config's own n reuses the model ``make demo`` trained
+(``--demo-out``) when its settings are the same. Each trained network is then evaluated on the demo's test set
+twice, with and without regression. Printed (and written to ``OUT/ablation.json`` and ``OUT/ablation.md``): AR
+and its three parts, AR of the symmetric and of the other objects (mean of per-object AR), correspondences per
+(image, object) estimate, fitting iterations per estimate, and seconds per image of the correspondences and the
+fitting.
 
     python scripts/ablate_fragments.py [--out outputs/ablation] [--fragments 1 16 64] [-- extra epos arguments]
 

@@ -51,6 +51,10 @@ def test_every_shipped_config_is_covered():
 def test_standalone_configs_parse(capsys, name):
     config = composed(capsys, CONFIGS / name)
     assert config["data"]["num_fragments"] >= 1 and config["model"]["backbone"]
+    checkpoints = [c["class_path"] for c in config["trainer"]["callbacks"] if c["class_path"].endswith("Checkpoint")]
+    # last.ckpt is the final step's (LastCheckpoint); a ModelCheckpoint, if any, stays the trainer's first
+    # checkpoint callback, the one `--ckpt_path best` asks
+    assert checkpoints[-1] == "epos_lightning.lit.callbacks.LastCheckpoint"
 
 
 @pytest.mark.parametrize("name", OVERLAYS)
