@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import torch
-from lightning.pytorch.callbacks import Timer
 
 from epos_lightning.bop import BopDataset, read_results_csv
 from epos_lightning.bop.io import write_image
@@ -31,7 +30,7 @@ from epos_lightning.inference.breakdown import (
     json_ready,
     load_weights,
 )
-from epos_lightning.lit.callbacks import BopResultsWriter
+from epos_lightning.lit.callbacks import BopResultsWriter, max_time_seconds
 from epos_lightning.objects.procedural import procedural_objects
 from epos_lightning.utils import settings_digest, write_json_atomic, write_text_atomic
 from epos_lightning.vis import overlay_grid
@@ -54,13 +53,6 @@ def make_test_set(root: Path, force: bool, test_set: dict | None = None) -> bool
     return True
 
 
-def _max_time_s(trainer) -> float | None:
-    """The trainer's ``max_time`` in seconds (its ``Timer``'s duration), None without one."""
-    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
-    remaining = timer.time_remaining("train") if timer is not None else None
-    return None if remaining is None else remaining + timer.time_elapsed("train")
-
-
 def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
     """``epos fit`` with the demo config (the CLI built with ``run=False``, then ``trainer.fit``); resumes an
     interrupted run with the same settings from its last checkpoint."""
@@ -79,7 +71,7 @@ def train(config: str, out: Path, extra: list[str], state: dict) -> dict:
     state["partial"] = {"digest": digest, "checkpoint": str(last)}
     write_json_atomic(out / "demo_state.json", state)
     steps, batch = cli.trainer.max_steps, cli.datamodule.batch_size
-    budget_s = _max_time_s(cli.trainer)
+    budget_s = max_time_seconds(cli.trainer)
     by_time = cli.model.hparams.decay_by_time and budget_s is not None
     budget = (f"for {budget_s / 60:.1f} min (trainer.max_time; the learning rate decays to 0 there), at most "
               f"{steps} steps" if by_time else f"for {steps} steps")

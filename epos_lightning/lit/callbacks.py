@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from lightning.pytorch import Callback
-from lightning.pytorch.callbacks import BasePredictionWriter, Checkpoint
+from lightning.pytorch.callbacks import BasePredictionWriter, Checkpoint, Timer
 
 from epos_lightning.bop.results import PoseEstimate, result_filename, write_results_csv
 from epos_lightning.utils import write_json_atomic
@@ -83,6 +83,13 @@ class TrainingSpeed(Callback):
 
     def on_train_end(self, trainer, pl_module) -> None:
         self._pause()
+
+
+def max_time_seconds(trainer) -> float | None:
+    """The trainer's ``max_time`` in seconds (its ``Timer``'s duration), None without one."""
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    remaining = timer.time_remaining("train") if timer is not None else None
+    return None if remaining is None else remaining + timer.time_elapsed("train")
 
 
 def save_checkpoint_atomically(trainer, path: Path) -> None:
