@@ -12,6 +12,8 @@
 # fixed distances. Each training scene holds 6-10 objects (repeated where the set has fewer): a quarter of its pixels
 # are foreground instead of 15 % with 3-6, and only those pixels teach fragments and coordinates
 # (scripts/efficiency_study.py at 20 minutes, 2026-12-21: AR 13.8 against 9.4, object IoU 73 against 43 %).
+# n = 64 fragments, the paper's: in the fragment ablation of b529e16 (20 minutes each, decayed by time) n = 64 gave
+# AR 30.2 against 18.6 for n = 16 (both over four fitter seeds), 13.3 against 10.0 % correct correspondences.
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -55,7 +57,7 @@ model:
   pose_val_images: 8
 data:
   objects: procedural
-  num_fragments: 16
+  num_fragments: 64
   image_width: 320
   image_height: 240
   train_source: synthetic
