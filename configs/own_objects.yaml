@@ -8,8 +8,9 @@
 # data.image_width/height to the aspect ratio of your camera (images are resized to this size, never cropped).
 # Each scene holds 6-10 objects (repeated where you have fewer), as in configs/demo.yaml: the fragment and
 # coordinate losses learn only from object pixels, and fuller scenes gave the demo AR 13.8 against 9.4 at 20 minutes.
-# MobileNetV3-Large DeepLabv3+ with Adam, n = 64 fragments (the paper's), 640x480: meant for one GPU; on a CPU use
-# smaller images (e.g. --data.image_width 320 --data.image_height 240) and --data.num_fragments 16.
+# MobileNetV3-Large DeepLabv3+ with Adam, n = 64 fragments (the paper's; also the demo's, ahead of n = 16 in its
+# fragment ablation), 640x480: meant for one GPU; on a CPU use smaller images (e.g. --data.image_width 320
+# --data.image_height 240).
 seed_everything: 0
 trainer:
   accelerator: auto
