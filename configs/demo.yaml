@@ -13,7 +13,8 @@
 # are foreground instead of 15 % with 3-6, and only those pixels teach fragments and coordinates
 # (scripts/efficiency_study.py at 20 minutes, 2026-12-21: AR 13.8 against 9.4, object IoU 73 against 43 %).
 # n = 64 fragments, the paper's: in the fragment ablation of b529e16 (20 minutes each, decayed by time) n = 64 gave
-# AR 30.2 against 18.6 for n = 16 (both over four fitter seeds), 13.3 against 10.0 % correct correspondences.
+# AR 30.2 against 18.6 for n = 16 (both over four fitter seeds), 13.3 against 10.0 % correct correspondences; the
+# fresh-clone demo with n = 64 (2ec11ca) AR 25.1 against 17.9 with n = 16 (b529e16).
 seed_everything: 0
 trainer:
   accelerator: cpu
