@@ -3,8 +3,13 @@ network is scored with and without regression, and the table and JSON hold one r
 
 import json
 import sys
+from pathlib import Path
 
 import pytest
+import yaml
+
+CONFIG_N = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "demo.yaml").read_text())["data"][
+    "num_fragments"]
 
 pytestmark = pytest.mark.render
 
@@ -25,14 +30,14 @@ def test_ablation_reuses_the_demo_model_and_writes_the_table(tmp_path, monkeypat
     capsys.readouterr()
 
     out = tmp_path / "ablation"
-    assert ablate.main(["--out", str(out), "--demo-out", str(tmp_path / "demo"), "--fragments", "1", "16",
+    assert ablate.main(["--out", str(out), "--demo-out", str(tmp_path / "demo"), "--fragments", "1", str(CONFIG_N),
                         *tiny]) == 0
     printed = capsys.readouterr().out
     rows = json.loads((out / "ablation.json").read_text())["rows"]
-    assert [(r["n"], r["regression"]) for r in rows] == [(1, True), (1, False), (16, True), (16, False)]
+    assert [(r["n"], r["regression"]) for r in rows] == [(1, True), (1, False), (CONFIG_N, True), (CONFIG_N, False)]
     assert all(r["steps"] == 2 for r in rows)  # the same budget for every n
-    n16 = json.loads((out / "n16" / "demo_state.json").read_text())
-    assert n16["train"]["checkpoint"] == demo_ckpt  # the config's own n: the demo's model, not trained again
+    own = json.loads((out / f"n{CONFIG_N}" / "demo_state.json").read_text())
+    assert own["train"]["checkpoint"] == demo_ckpt  # the config's own n: the demo's model, not trained again
     n1 = json.loads((out / "n1" / "demo_state.json").read_text())
     assert n1["train"]["checkpoint"] != demo_ckpt and "n1" in n1["train"]["checkpoint"]
     table = (out / "ablation.md").read_text()
