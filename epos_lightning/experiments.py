@@ -14,12 +14,11 @@ import time
 from pathlib import Path
 
 from lightning.pytorch import Callback
-from lightning.pytorch.callbacks import Timer
 
 from epos_lightning.cli import run_cli
 from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
 from epos_lightning.inference.breakdown import Breakdown, breakdown_rows, load_weights
-from epos_lightning.lit.callbacks import is_last_step, save_checkpoint_atomically
+from epos_lightning.lit.callbacks import is_last_step, save_checkpoint_atomically, trainer_timer
 from epos_lightning.utils import write_json_atomic
 
 #: The columns of a scored checkpoint.
@@ -37,7 +36,7 @@ def curve_steps(first: int, horizon: int) -> list[int]:
 
 
 def _train_seconds(trainer) -> float:
-    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    timer = trainer_timer(trainer)
     return float(timer.time_elapsed("train")) if timer is not None else float("nan")
 
 

@@ -85,9 +85,14 @@ class TrainingSpeed(Callback):
         self._pause()
 
 
+def trainer_timer(trainer) -> Timer | None:
+    """The trainer's ``Timer`` (Lightning adds one for ``max_time``), None without one or without a trainer."""
+    return next((c for c in trainer.callbacks if isinstance(c, Timer)), None) if trainer is not None else None
+
+
 def max_time_seconds(trainer) -> float | None:
     """The trainer's ``max_time`` in seconds (its ``Timer``'s duration), None without one."""
-    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    timer = trainer_timer(trainer)
     remaining = timer.time_remaining("train") if timer is not None else None
     return None if remaining is None else remaining + timer.time_elapsed("train")
 

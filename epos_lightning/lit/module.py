@@ -30,13 +30,13 @@ from typing import Any, Literal
 
 import torch
 from lightning.pytorch import LightningModule
-from lightning.pytorch.callbacks import Timer
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable, instantiate_class
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 
 from epos_lightning.fitting import FitOptions
 from epos_lightning.inference import PoseEstimator, batch_targets
+from epos_lightning.lit.callbacks import max_time_seconds, trainer_timer
 from epos_lightning.lit.metrics import PixelMetricSums
 from epos_lightning.lit.panels import epos_panels
 from epos_lightning.lit.pose_validation import PoseValidation
@@ -391,10 +391,7 @@ class EposModule(LightningModule):
 
     def _time_fraction(self) -> float:
         """The fraction of the trainer's ``max_time`` spent training so far (0 without one)."""
-        trainer = self._trainer
-        timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None) if trainer is not None else None
-        remaining = timer.time_remaining("train") if timer is not None else None
-        if remaining is None:
+        total = max_time_seconds(self._trainer) if self._trainer is not None else None
+        if total is None:
             return 0.0
-        elapsed = timer.time_elapsed("train")
-        return min(1.0, elapsed / max(elapsed + remaining, 1e-9))
+        return min(1.0, trainer_timer(self._trainer).time_elapsed("train") / max(total, 1e-9))
