@@ -13,13 +13,10 @@ import math
 import time
 from pathlib import Path
 
-from lightning.pytorch import Callback
-
 from epos_lightning.cli import run_cli
 from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
 from epos_lightning.inference.breakdown import Breakdown, breakdown_rows, load_weights
-from epos_lightning.lit.callbacks import is_last_step, save_checkpoint_atomically, trainer_timer
-from epos_lightning.utils import write_json_atomic
+from epos_lightning.lit.callbacks import CurveCheckpoints
 
 #: The columns of a scored checkpoint.
 CURVE_COLUMNS = ["step", "images", "train_minutes", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc",
@@ -33,44 +30,6 @@ def curve_steps(first: int, horizon: int) -> list[int]:
         steps.append(s)
         s *= 2
     return steps
-
-
-def _train_seconds(trainer) -> float:
-    timer = trainer_timer(trainer)
-    return float(timer.time_elapsed("train")) if timer is not None else float("nan")
-
-
-class CurveCheckpoints(Callback):
-    """Saves ``step_XXXXXXX.ckpt`` at the curve's steps (with its training time in ``step_XXXXXXX.json``), and
-    ``resume.ckpt`` every ``save_minutes`` and when the sitting ends.
-
-    The last resume checkpoint is written at the end of the sitting's last step, where the trainer's ``Timer`` (or
-    ``stop_step``) has just asked to stop or ``max_steps`` is reached: a checkpoint written once training has ended
-    would count the interrupted epoch as finished, and the next sitting would start a new epoch from its beginning,
-    with scenes seen before instead of the epoch's unseen ones. So it must come after the ``Timer`` among the
-    trainer's callbacks (it does when appended to a built trainer, as :func:`train_for` does)."""
-
-    def __init__(self, dirpath: Path, steps: list[int], save_minutes: float, stop_step: int | None = None):
-        self.dirpath, self.steps, self.save_seconds = Path(dirpath), set(steps), 60.0 * save_minutes
-        self.stop_step = stop_step
-        self._last_save = time.monotonic()
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        step = trainer.global_step
-        if step in self.steps:
-            save_checkpoint_atomically(trainer, self.dirpath / f"step_{step:07d}.ckpt")
-            write_json_atomic(self.dirpath / f"step_{step:07d}.json",
-                              {"step": step, "train_seconds": _train_seconds(trainer)})
-        if self.stop_step is not None and step >= self.stop_step:
-            trainer.should_stop = True
-        if is_last_step(trainer) or time.monotonic() - self._last_save > self.save_seconds:
-            self.resume_checkpoint(trainer)
-
-    def resume_checkpoint(self, trainer) -> None:
-        save_checkpoint_atomically(trainer, self.dirpath / "resume.ckpt")
-        write_json_atomic(self.dirpath / "resume.json",
-                          {"step": trainer.global_step, "train_seconds": _train_seconds(trainer)})
-        self._last_save = time.monotonic()
 
 
 def _hms(seconds: float) -> str:

@@ -8,7 +8,9 @@ excluded (Lightning's ``ThroughputMonitor`` reports windowed rates and takes a P
 config cannot give). ``LastCheckpoint`` writes ``last.ckpt`` at the run's final step: Lightning's
 ``ModelCheckpoint(save_last=True)`` writes it only where its top-k saves, at a validation that improved the
 monitored value, so a run stopped by ``trainer.max_time`` between validations (or whose last validation did not
-improve) left the weights of an earlier step there.
+improve) left the weights of an earlier step there. ``CurveCheckpoints`` saves a learning curve's checkpoints
+(``epos_lightning.experiments``) at chosen steps, with their training time, and a resume checkpoint every few
+minutes.
 """
 
 from __future__ import annotations
@@ -152,6 +154,45 @@ class LastCheckpoint(Checkpoint):
     def on_train_end(self, trainer, pl_module) -> None:
         if self._saved_step != trainer.global_step:
             self._save(trainer)
+
+
+def train_seconds(trainer) -> float:
+    """Training time so far by the trainer's ``Timer`` (validation excluded); NaN without one."""
+    timer = trainer_timer(trainer)
+    return float(timer.time_elapsed("train")) if timer is not None else float("nan")
+
+
+class CurveCheckpoints(Callback):
+    """Saves ``step_XXXXXXX.ckpt`` at the curve's steps (with its training time in ``step_XXXXXXX.json``), and
+    ``resume.ckpt`` every ``save_minutes`` and when the sitting ends.
+
+    The last resume checkpoint is written at the end of the sitting's last step, where the trainer's ``Timer`` (or
+    ``stop_step``) has just asked to stop or ``max_steps`` is reached: a checkpoint written once training has ended
+    would count the interrupted epoch as finished, and the next sitting would start a new epoch from its beginning,
+    with scenes seen before instead of the epoch's unseen ones. So it must come after the ``Timer`` among the
+    trainer's callbacks (it does when appended to a built trainer, as :func:`train_for` does)."""
+
+    def __init__(self, dirpath: Path, steps: list[int], save_minutes: float, stop_step: int | None = None):
+        self.dirpath, self.steps, self.save_seconds = Path(dirpath), set(steps), 60.0 * save_minutes
+        self.stop_step = stop_step
+        self._last_save = time.monotonic()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if step in self.steps:
+            save_checkpoint_atomically(trainer, self.dirpath / f"step_{step:07d}.ckpt")
+            write_json_atomic(self.dirpath / f"step_{step:07d}.json",
+                              {"step": step, "train_seconds": train_seconds(trainer)})
+        if self.stop_step is not None and step >= self.stop_step:
+            trainer.should_stop = True
+        if is_last_step(trainer) or time.monotonic() - self._last_save > self.save_seconds:
+            self.resume_checkpoint(trainer)
+
+    def resume_checkpoint(self, trainer) -> None:
+        save_checkpoint_atomically(trainer, self.dirpath / "resume.ckpt")
+        write_json_atomic(self.dirpath / "resume.json",
+                          {"step": trainer.global_step, "train_seconds": train_seconds(trainer)})
+        self._last_save = time.monotonic()
 
 
 class BopResultsWriter(BasePredictionWriter):
