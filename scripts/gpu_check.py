@@ -177,13 +177,13 @@ def main(argv: list[str] | None = None) -> int:
         text = check.run("fitter", [py, "scripts/bench_fitting.py", "--methods", "ours,poselib", "--ours-variants",
                                     "default", "--repeat", "3", "--fresh", "0", "--threads", "1"], timeout_s=240)
         check.add(fitter_figures(text, a.device))
-    if "train" in steps:
+    if "train" in steps:  # on 2 CPU cores, scoring a barely trained network at 640x480 takes minutes
         name = f"demo recipe at 640x480 on the {'GPU' if gpu else 'CPU'}"
         variant = (f"{name}=--trainer.accelerator {'gpu' if gpu else 'cpu'} --data.image_width 640 "
                    f"--data.image_height 480 --data.train_crop [320,256] --data.num_workers {12 if gpu else 2}")
         text = check.run("train", [py, "scripts/efficiency_study.py", "--minutes", str(a.train_minutes), "--out",
                                    str(out / "train"), "--variant", variant, "--only", name], env=gl,
-                         timeout_s=60 * a.train_minutes + 240)
+                         timeout_s=60 * a.train_minutes + (240 if gpu else 900))
         check.add(train_figures(text, out / "train" / "study.csv", a.train_minutes))
     if "render" in steps:
         text = check.run("render", [py, "scripts/bench_data.py", "--images", "24"], env=gl, timeout_s=240)
