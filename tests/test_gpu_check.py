@@ -1,7 +1,9 @@
 """``scripts/gpu_check.py`` without a GPU: it refuses to start on CUDA when none is visible, and ``--device cpu``
-runs its steps through the real scripts; the figures in its table are those of the steps' own outputs."""
+runs its steps through the real scripts (``--runslow``); the figures in its table are those of the steps' own
+outputs."""
 
 import re
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -31,6 +33,26 @@ def _log_row(log: str, name: str) -> list[str]:
     return [c.strip() for c in line.strip("|").split("|")]
 
 
+def test_fitter_figures_read_the_benchmark_table(load_script, capsys):
+    """A round trip through ``bench_fitting.py``'s own table printer: the ratio is PoseLib's CPU seconds over ours
+    (wall seconds on CUDA, CPU seconds on the CPU), the accuracies are those printed."""
+    gc, bf = load_script("gpu_check"), load_script("bench_fitting")
+    ps = SimpleNamespace(name="public", corr=[0, 1], gt=[([0],), ([0],)])
+    metrics = {"mspd10": 1.0, "mssd01": 0.9, "ar_mspd": 0.987, "ar_mssd": 0.876}
+    bf.print_set(ps, [{"name": "poselib_400", "overall": dict(metrics, ar_mspd=0.993, ar_mssd=0.825),
+                       "med": 0.002, "total": 2.4, "cpu": 2.4},
+                      {"name": "ours_default_cpu", "overall": metrics, "med": float("nan"), "total": 0.7, "cpu": 1.2},
+                      {"name": "ours_default_cuda", "overall": metrics, "med": float("nan"), "total": 0.3, "cpu": 0.3}])
+    text = capsys.readouterr().out
+    assert dict(gc.fitter_figures(text, "cpu"))["fitter throughput, ours cpu / PoseLib CPU (public set)"] == "2.0x"
+    cuda = dict(gc.fitter_figures(text, "cuda"))
+    assert cuda["fitter throughput, ours cuda / PoseLib CPU (public set)"] == "8.0x"
+    assert cuda["  AR_MSPD / AR_MSSD, ours cuda"] == "0.987 / 0.876"
+    assert cuda["  AR_MSPD / AR_MSSD, PoseLib"] == "0.993 / 0.825"
+    assert "n/a" in gc.fitter_figures("no table", "cuda")[0][1]
+
+
+@pytest.mark.slow
 def test_fitter_step_on_cpu(tmp_path, load_script):
     """The fitter step runs ``bench_fitting.py`` on the public PnP set; the table's ratio and accuracies are the
     ones in the benchmark's own Markdown table (PoseLib's CPU seconds over ours)."""
