@@ -17,6 +17,7 @@ from epos_lightning.cli import run_cli
 from epos_lightning.eval.bop19 import NOTE_VSD_NEEDS_DEPTH, Bop19Evaluator
 from epos_lightning.inference.breakdown import Breakdown, breakdown_rows, load_weights
 from epos_lightning.lit.callbacks import CurveCheckpoints
+from epos_lightning.utils import max_time_string
 
 #: The columns of a scored checkpoint.
 CURVE_COLUMNS = ["step", "images", "train_minutes", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "obj_iou", "frag_acc",
@@ -32,11 +33,6 @@ def curve_steps(first: int, horizon: int) -> list[int]:
     return steps
 
 
-def _hms(seconds: float) -> str:
-    s = int(math.ceil(seconds))
-    return f"{s // 86400:02d}:{s % 86400 // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
 def train_for(config: str, out: Path, extra: list[str], budget_s: float, horizon: int, steps: list[int] = (),
               resume: Path | None = None, trained_s: float = 0.0, save_minutes: float = 10.0,
               decay_by_time: bool = False, stop_step: int | None = None) -> Path:
@@ -47,7 +43,7 @@ def train_for(config: str, out: Path, extra: list[str], budget_s: float, horizon
     ckpt_dir = out / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     args = ["-c", config, "--trainer.logger.init_args.save_dir", str(out), "--trainer.max_steps", str(horizon),
-            "--trainer.max_time", _hms(trained_s + budget_s), "--trainer.limit_val_batches", "0",
+            "--trainer.max_time", max_time_string(trained_s + budget_s), "--trainer.limit_val_batches", "0",
             "--model.decay_by_time", str(decay_by_time).lower(), *extra]
     cli = run_cli(args, run=False)
     dm = cli.datamodule

@@ -12,6 +12,7 @@ import csv
 import hashlib
 import io
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -170,6 +171,16 @@ def split_extra_args(argv: list[str]) -> tuple[list[str], list[str]]:
         return list(argv), []
     i = argv.index("--")
     return list(argv[:i]), list(argv[i + 1:])
+
+
+def max_time_string(seconds: float) -> str:
+    """``seconds`` (rounded up to whole seconds) as Lightning's ``trainer.max_time`` string ``DD:HH:MM:SS``.
+
+    >>> max_time_string(90.2)
+    '00:00:01:31'
+    """
+    s = int(math.ceil(seconds))
+    return f"{s // 86400:02d}:{s % 86400 // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def settings_digest(*parts: Any) -> str:

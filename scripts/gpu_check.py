@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from epos_lightning.errors import run_command
-from epos_lightning.utils import dataset_argument, write_text_atomic
+from epos_lightning.utils import dataset_argument, max_time_string, write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = ("fitter", "train", "render", "lmo")
@@ -48,7 +48,7 @@ class Check:
         self.out, self.deadline, self.rows = out, time.monotonic() + 60.0 * total_minutes, [first_row]
 
     def run(self, name: str, cmd: list[str], env: dict | None = None, timeout_s: float = 600) -> str:
-        """Run one step (at most ``timeout_s`` and what is left of the deadline), its output teed to
+        """Run one step (at most ``timeout_s`` and what is left of the deadline), its output written to
         ``OUT/<name>.log``; returns the output ('' when it failed, timed out or was not started)."""
         left = self.deadline - time.monotonic() - 10.0  # the table's own seconds
         if left < 30.0:
@@ -132,11 +132,6 @@ def lmo_figures(text: str, state: Path, preset: str) -> list[tuple[str, str]]:
             ("  AR_MSSD / AR_MSPD on the 20 real images", f"{sc['ar_mssd']:.3f} / {sc['ar_mspd']:.3f}")]
 
 
-def _hms(minutes: float) -> str:
-    s = int(round(60 * minutes))
-    return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "gpu_check")
@@ -191,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     if "lmo" in steps:
         preset = "gpu" if gpu else "cpu"
         text = check.run("lmo", [py, "scripts/lmo_synth.py", "--preset", preset, "--dataset", str(a.dataset),
-                                 "--out", str(out / "lmo"), "--", "--trainer.max_time", _hms(a.lmo_minutes)],
+                                 "--out", str(out / "lmo"), "--",
+                                 "--trainer.max_time", max_time_string(60 * a.lmo_minutes)],
                          env=gl, timeout_s=60 * a.lmo_minutes + 300)
         check.add(lmo_figures(text, out / "lmo" / "demo_state.json", preset))
     print("\n" + check.table())

@@ -92,6 +92,12 @@ def trainer_timer(trainer) -> Timer | None:
     return next((c for c in trainer.callbacks if isinstance(c, Timer)), None) if trainer is not None else None
 
 
+def train_seconds(trainer) -> float:
+    """Training time so far by the trainer's ``Timer`` (validation excluded); NaN without one."""
+    timer = trainer_timer(trainer)
+    return float(timer.time_elapsed("train")) if timer is not None else float("nan")
+
+
 def max_time_seconds(trainer) -> float | None:
     """The trainer's ``max_time`` in seconds (its ``Timer``'s duration), None without one."""
     timer = trainer_timer(trainer)
@@ -154,12 +160,6 @@ class LastCheckpoint(Checkpoint):
     def on_train_end(self, trainer, pl_module) -> None:
         if self._saved_step != trainer.global_step:
             self._save(trainer)
-
-
-def train_seconds(trainer) -> float:
-    """Training time so far by the trainer's ``Timer`` (validation excluded); NaN without one."""
-    timer = trainer_timer(trainer)
-    return float(timer.time_elapsed("train")) if timer is not None else float("nan")
 
 
 class CurveCheckpoints(Callback):

@@ -36,7 +36,7 @@ from torch import nn
 
 from epos_lightning.fitting import FitOptions
 from epos_lightning.inference import PoseEstimator, batch_targets
-from epos_lightning.lit.callbacks import max_time_seconds, trainer_timer
+from epos_lightning.lit.callbacks import max_time_seconds, train_seconds
 from epos_lightning.lit.metrics import PixelMetricSums
 from epos_lightning.lit.panels import epos_panels
 from epos_lightning.lit.pose_validation import PoseValidation
@@ -394,4 +394,4 @@ class EposModule(LightningModule):
         total = max_time_seconds(self._trainer) if self._trainer is not None else None
         if total is None:
             return 0.0
-        return min(1.0, trainer_timer(self._trainer).time_elapsed("train") / max(total, 1e-9))
+        return min(1.0, train_seconds(self._trainer) / max(total, 1e-9))
