@@ -11,6 +11,9 @@
 #   epos fit -c configs/lmo_synth.yaml --data.objects LMO/models --data.val_source LMO
 # On a GPU: scripts/lmo_synth.py --preset gpu (640x480, n = 64, about 8 minutes of training).
 # Afterwards, where the errors come from: scripts/error_breakdown.py --config configs/lmo_synth.yaml ...
+# n = 64 fragments (the paper's, as configs/demo.yaml): the demo's learning curve has n = 64 ahead of n = 16 at
+# every point from 2,000 training images on; after the 30 CPU-minutes here both give AR_MSSD = AR_MSPD = 0.0 on the
+# real images (README, "LM-O from its meshes alone").
 seed_everything: 0
 trainer:
   accelerator: auto
@@ -46,7 +49,7 @@ model:
   pose_val_images: 20
 data:
   objects: null  # --data.objects LMO_DEV/models (scripts/lmo_synth.py --dataset LMO_DEV sets both)
-  num_fragments: 16
+  num_fragments: 64
   image_width: 320
   image_height: 240
   train_source: synthetic

@@ -4,8 +4,8 @@ real test images, score them by BOP19 (AR_MSSD, AR_MSPD: the images have no dept
     python scripts/lmo_synth.py [--preset cpu|gpu] --dataset DIR [--out DIR] [--scratch] [-- extra epos arguments]
 
 Presets (the budgets of the issue; extra arguments after ``--`` override them):
-  cpu  the config as it is: 320x240, n = 16, about 30 minutes of training on 2 cores (``trainer.max_time``);
-  gpu  640x480, n = 64 (the paper's), batch 8, 12 rendering workers, EGL rendering, about 8 minutes of training.
+  cpu  the config as it is: 320x240, n = 64, about 30 minutes of training on 2 cores (``trainer.max_time``);
+  gpu  640x480, batch 8, 12 rendering workers, EGL rendering, about 8 minutes of training.
 ``--scratch`` trains the same network from random initialisation instead of the ImageNet weights (the
 comparison the issue asks for). Steps are reused as in ``scripts/demo.py`` (``OUT/demo_state.json``).
 
@@ -33,7 +33,7 @@ PRESETS = {
     "cpu": [],
     "gpu": ["--trainer.accelerator", "gpu", "--trainer.max_time", "00:00:08:00", "--trainer.max_steps", "4000",
             "--data.train_samples", "32000", "--trainer.val_check_interval", "2000", "--data.image_width", "640",
-            "--data.image_height", "480", "--data.num_fragments", "64", "--data.batch_size", "8",
+            "--data.image_height", "480", "--data.batch_size", "8",
             "--data.num_workers", "12"],
 }
 
