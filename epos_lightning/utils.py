@@ -197,6 +197,15 @@ def write_csv_atomic(path: str | os.PathLike, columns: list[str], rows: list[dic
     write_text_atomic(path, buf.getvalue())
 
 
+def read_csv(path: str | os.PathLike) -> list[dict]:
+    """The rows of a CSV with a header line as dicts of strings (``write_csv_atomic``'s output); [] without a file."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def dataset_argument(value: str | os.PathLike | None, env: str = "EPOS_LMO_DEV", flag: str = "--dataset") -> Path:
     """A BOP dataset folder from a command-line value or, when none is given, the environment variable ``env``;
     a clear error when neither is set or the folder has no ``models/``."""

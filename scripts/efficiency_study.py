@@ -14,7 +14,6 @@ same settings is not run again) and the table is printed at the end.
 from __future__ import annotations
 
 import argparse
-import csv
 import shlex
 import shutil
 import sys
@@ -24,7 +23,7 @@ from epos_lightning.data.synthesize import DEMO_TEST_SET, ensure_bop_dataset
 from epos_lightning.errors import run_command
 from epos_lightning.experiments import CURVE_COLUMNS, format_value, score_checkpoints, train_for
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_csv_atomic
+from epos_lightning.utils import read_csv, read_json, settings_digest, split_extra_args, write_csv_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_SET = DEMO_TEST_SET
@@ -67,13 +66,6 @@ VARIANTS: dict[str, list[str]] = {
                                                    "--model.backbone_weights", "null"],
 }
 COLUMNS = ["variant", "arguments", "minutes", "steps", *CURVE_COLUMNS[1:], "digest"]
-
-
-def read_table(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def run_variant(name: str, args: list[str], config: str, out: Path, minutes: float, dataset: Path) -> dict:
@@ -121,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     dataset = out / "procedural_bop"
     ensure_bop_dataset(dataset, procedural_objects(), **TEST_SET)
     table_path = out / "study.csv"
-    rows = read_table(table_path)
+    rows = read_csv(table_path)
     config_text = Path(a.config).read_text()
     for name in a.only or list(variants):
         args = [*variants[name], *extra]

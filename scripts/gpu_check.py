@@ -23,8 +23,6 @@ preset): a check of this script on any machine, with CPU figures.
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import os
 import re
 import subprocess
@@ -33,11 +31,10 @@ import time
 from pathlib import Path
 
 from epos_lightning.errors import run_command
-from epos_lightning.utils import dataset_argument, max_time_string, write_text_atomic
+from epos_lightning.utils import dataset_argument, max_time_string, read_csv, read_json, write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = ("fitter", "train", "render", "lmo")
-
 
 
 class Check:
@@ -104,10 +101,10 @@ def fitter_figures(text: str, device: str) -> list[tuple[str, str]]:
 
 def train_figures(text: str, study: Path, minutes: float) -> list[tuple[str, str]]:
     """From ``efficiency_study.py``'s ``study.csv``: training images/s and the scores of its last row."""
-    if not text or not study.is_file():
+    rows = read_csv(study) if text else []
+    if not rows:
         return [("training", "n/a (see train.log)")]
-    with open(study, newline="") as f:
-        r = list(csv.DictReader(f))[-1]
+    r = rows[-1]
     return [("training images/s (demo recipe, 640x480, windows 320x256)", f"{int(r['images']) / (60 * minutes):.1f}"),
             (f"  AR / AR_MSSD / AR_MSPD after {minutes:g} min ({r['steps']} steps)",
              f"{r['ar']} / {r['ar_mssd']} / {r['ar_mspd']}"),
@@ -126,7 +123,7 @@ def lmo_figures(text: str, state: Path, preset: str) -> list[tuple[str, str]]:
     """From ``lmo_synth.py``'s ``demo_state.json``: steps, training images/s, AR_MSSD and AR_MSPD."""
     if not text or not state.is_file():
         return [(f"LM-O {preset} preset", "n/a (see lmo.log)")]
-    s = json.loads(state.read_text())
+    s = read_json(state)
     sc, tr = s["results"]["scores"], s["train"]
     return [(f"LM-O {preset} preset: {tr['steps']} steps, training images/s", f"{tr['images_per_s']:.1f}"),
             ("  AR_MSSD / AR_MSPD on the 20 real images", f"{sc['ar_mssd']:.3f} / {sc['ar_mspd']:.3f}")]

@@ -26,7 +26,6 @@ validation.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
 from pathlib import Path
@@ -37,18 +36,22 @@ from epos_lightning.errors import run_command
 from epos_lightning.experiments import CURVE_COLUMNS as COLUMNS
 from epos_lightning.experiments import curve_steps, format_value, score_checkpoints, train_for
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.utils import read_json, settings_digest, split_extra_args, write_csv_atomic, write_json_atomic
+from epos_lightning.utils import (
+    read_csv,
+    read_json,
+    settings_digest,
+    split_extra_args,
+    write_csv_atomic,
+    write_json_atomic,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_SET = DEMO_TEST_SET
 
 
 def read_rows(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return [{k: (int(v) if k in ("step", "images") else (float(v) if v not in ("", "n/a") else None))
-                 for k, v in r.items()} for r in csv.DictReader(f)]
+    return [{k: (int(v) if k in ("step", "images") else (float(v) if v not in ("", "n/a") else None))
+             for k, v in r.items()} for r in read_csv(path)]
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:

@@ -12,6 +12,8 @@ import pytest
 from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from epos_lightning.utils import read_csv
+
 pytestmark = pytest.mark.render
 
 SMALL_TEST_SET = dict(num_scenes=1, images_per_scene=2, width=160, height=120, distance_mm=(250.0, 400.0))
@@ -91,7 +93,7 @@ def test_efficiency_study_runs_and_skips_measured_variants(tmp_path, monkeypatch
     args = ["--out", str(out), "--minutes", "0.05", "--variant", "crop=--data.train_crop [32,32]",
             "--only", "baseline", "crop", *tiny(tmp_path)]
     assert study.main(args) == 0
-    rows = study.read_table(out / "study.csv")
+    rows = read_csv(out / "study.csv")
     assert [r["variant"] for r in rows] == ["baseline", "crop"] and all(int(r["steps"]) >= 1 for r in rows)
     assert rows[1]["arguments"].startswith("--data.train_crop")
     capsys.readouterr()
