@@ -391,7 +391,7 @@ class EposModule(LightningModule):
 
     def _time_fraction(self) -> float:
         """The fraction of the trainer's ``max_time`` spent training so far (0 without one)."""
-        total = max_time_seconds(self._trainer) if self._trainer is not None else None
+        total = max_time_seconds(self._trainer)  # None without a trainer or without max_time
         if total is None:
             return 0.0
         return min(1.0, train_seconds(self._trainer) / max(total, 1e-9))
