@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         print("no checkpoint to score yet")
         return 0
     write_rows(csv_path, rows)
-    title = f"{Path(a.config).name} {' '.join(extra)}".strip()
+    title = f"{Path(a.config).name} {' '.join(extra)}".strip() + f", learning rate over {a.horizon_steps} steps"
     plot(rows, out / "learning_curve.png", title)
     print(f"wrote {csv_path} and {out / 'learning_curve.png'}")
     for r in sorted(rows, key=lambda r: r["step"]):
