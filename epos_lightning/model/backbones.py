@@ -27,8 +27,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 class Backbone(nn.Module):
     """A torchvision or timm backbone split into stages; returns the stride-4 and the encoder features.
 
-    ``output_stride`` (8 or 16) is a choice for EfficientNet-Lite only; the others have a fixed one, and ``None`` takes
-    the backbone's default.
+    ``output_stride`` (8, 16 or 32) is a choice for EfficientNet-Lite only; the others have a fixed one, and ``None``
+    takes the backbone's default.
     """
 
     def __init__(self, name: str, state: dict[str, torch.Tensor] | None = None, source: str = "",
@@ -62,8 +62,8 @@ class Backbone(nn.Module):
             self.low_stage, self.low_channels, self.out_channels, self.output_stride = 1, 24, 960, 16
         elif name in LITE_BACKBONES:
             output_stride = 16 if output_stride is None else output_stride
-            if output_stride not in (8, 16):
-                raise ValueError(f"output_stride: expected 8 or 16 for {name}, got {output_stride!r}")
+            if output_stride not in (8, 16, 32):
+                raise ValueError(f"output_stride: expected 8, 16 or 32 for {name}, got {output_stride!r}")
             net = build_efficientnet_lite(name, output_stride, state, source)
             self.stages, self.low_channels, self.out_channels = lite_stages(net)
             self.low_stage, self.output_stride = 1, output_stride

@@ -108,6 +108,9 @@ class EposNet(nn.Module):
         channels_last: keep parameters and activations in the channels-last memory format (same results; a training
             step of the configuration above took 0.9x as long on CPU, and 0.66x at output stride 8).
         aspp_dropout: dropout after the ASPP projection (the original: keep_prob 0.9).
+        decoder_channels: width C of the two decoder convolutions and so of the features the 1x1 heads read (the
+            original: 256). 128 is a cheaper network for small budgets: the demo's training step alone (2-thread
+            CPU, EfficientNet-Lite0, 240x320, batch 4) took 0.77x as long.
         head_init_std: std of the truncated-normal initialisation of the three 1x1 heads (the original: 0.01).
 
     The input is normalised inside with the statistics the backbone's weights were trained with (``pixel_mean``,
@@ -131,6 +134,7 @@ class EposNet(nn.Module):
         aspp_dropout: float = 0.1,
         bn_momentum: float = 0.1,
         head_init_std: float = 0.01,
+        decoder_channels: int = 256,
     ):
         super().__init__()
         if not isinstance(num_objects, int) or num_objects < 1:
@@ -139,6 +143,8 @@ class EposNet(nn.Module):
             raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments!r}")
         if backbone not in BACKBONES:
             raise ValueError(f"backbone: expected one of {BACKBONES}, got {backbone!r}")
+        if isinstance(decoder_channels, bool) or not isinstance(decoder_channels, int) or decoder_channels < 1:
+            raise ValueError(f"decoder_channels: expected a positive integer, got {decoder_channels!r}")
         if not 0 <= frozen_stages <= 5:
             raise ValueError(f"frozen_stages: expected 0..5, got {frozen_stages!r}")
         self.num_objects, self.num_fragments = num_objects, num_fragments
@@ -179,15 +185,16 @@ class EposNet(nn.Module):
             except RuntimeError as e:
                 raise ValueError(f"weights: {os.fspath(weights)!r} has an ASPP that does not fit: {e}") from e
         self.low_proj = _conv_bn_relu(self.backbone.low_channels, 48, 1)
+        c = self.decoder_channels = decoder_channels
         if self.separable:
-            self.decoder = nn.Sequential(_separable_conv_bn_relu(256 + 48, 256), _separable_conv_bn_relu(256, 256))
+            self.decoder = nn.Sequential(_separable_conv_bn_relu(256 + 48, c), _separable_conv_bn_relu(c, c))
         else:
-            self.decoder = nn.Sequential(_conv_bn_relu(256 + 48, 256, 3), _conv_bn_relu(256, 256, 3))
+            self.decoder = nn.Sequential(_conv_bn_relu(256 + 48, c, 3), _conv_bn_relu(c, c, 3))
 
         m, n = num_objects, num_fragments
-        self.obj_head = nn.Conv2d(256, m + 1, 1)
-        self.frag_head = nn.Conv2d(256, m * n, 1)
-        self.coord_head = nn.Conv2d(256, m * n * 3, 1)
+        self.obj_head = nn.Conv2d(c, m + 1, 1)
+        self.frag_head = nn.Conv2d(c, m * n, 1)
+        self.coord_head = nn.Conv2d(c, m * n * 3, 1)
         for head in (self.obj_head, self.frag_head, self.coord_head):
             nn.init.trunc_normal_(head.weight, std=head_init_std, a=-2 * head_init_std, b=2 * head_init_std)
             nn.init.zeros_(head.bias)
@@ -221,7 +228,7 @@ class EposNet(nn.Module):
         """Decoder features at stride 4.
 
         Shape:
-            - image: (B, 3, H, W) in [0, 1] -> (B, 256, H/4, W/4)
+            - image: (B, 3, H, W) in [0, 1] -> (B, C, H/4, W/4), C = ``decoder_channels``
         """
         sizes = check_shape(image, "image", "B 3 H W")
         if sizes["H"] % 4 or sizes["W"] % 4:
@@ -243,7 +250,7 @@ class EposNet(nn.Module):
         """All three heads at every pixel: 4mn + m + 1 channels.
 
         Shape:
-            - feats: (B, 256, h, w) -> EposOutput
+            - feats: (B, C, h, w) -> EposOutput
         """
         B, _, h, w = feats.shape
         m, n = self.num_objects, self.num_fragments
@@ -264,7 +271,7 @@ class EposNet(nn.Module):
         ``feats``, is reused.
 
         Shape:
-            - feats: (B, 256, h, w), index: (P, 4) rows [b, k, i, j] -> EposSparseOutput
+            - feats: (B, C, h, w), index: (P, 4) rows [b, k, i, j] -> EposSparseOutput
         """
         check_shape(index, "index", "P 4")
         m, n = self.num_objects, self.num_fragments

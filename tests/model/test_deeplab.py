@@ -39,6 +39,9 @@ def test_bad_arguments():
         EposNet(0, 4, backbone=MOBILE)
     with pytest.raises(ValueError, match="frozen_stages"):
         EposNet(2, 4, backbone=MOBILE, frozen_stages=7)
+    for bad in (0, 128.0, True):
+        with pytest.raises(ValueError, match="decoder_channels"):
+            EposNet(2, 4, backbone=MOBILE, decoder_channels=bad)
     net = EposNet(2, 4, backbone=MOBILE)
     with pytest.raises(ValueError, match="divisible by 4"):
         net(torch.rand(1, 3, 62, 96))
@@ -148,6 +151,23 @@ def test_gathered_training_path_equals_full_heads():
         grads.append([p.grad.clone() for p in (net.frag_head.weight, net.coord_head.bias, net.decoder[0][0].weight)])
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b)
+
+
+def test_decoder_channels():
+    """A narrower decoder: the features and the heads' inputs have its width, and the gathered training path still
+    equals the full heads."""
+    m, n, c = 3, 4, 32
+    torch.manual_seed(0)
+    net = EposNet(m, n, backbone=MOBILE, decoder_channels=c, head_init_std=0.5, aspp_dropout=0.0).double().eval()
+    image = torch.rand(2, 3, 32, 48, dtype=torch.float64)
+    with torch.no_grad():
+        assert net.features(image).shape == (2, c, 8, 12)
+        assert {h.in_channels for h in (net.obj_head, net.frag_head, net.coord_head)} == {c}
+        label = torch.randint(0, m + 1, (2, 8, 12))
+        sparse = net.forward_train(image, label)
+        full = gather_dense(net(image), foreground_index(label, m))
+    torch.testing.assert_close(sparse.frag_logits, full.frag_logits)
+    torch.testing.assert_close(sparse.frag_coords, full.frag_coords)
 
 
 def test_gathered_inference_path_equals_full_heads():

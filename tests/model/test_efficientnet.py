@@ -46,7 +46,8 @@ def _resize(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 
 # -- the pretrained weights and their normalisation on a real photo -------------------------------------------------
 @pytest.mark.parametrize("name, output_stride", [("efficientnet_lite0", 16), ("efficientnet_lite0", 8),
-                                                 ("efficientnet_lite1", 16), ("efficientnet_lite2", 16)])
+                                                 ("efficientnet_lite0", 32), ("efficientnet_lite1", 16),
+                                                 ("efficientnet_lite2", 16)])
 def test_imagenet_weights_classify_a_real_photo(lmo_dev, name, output_stride):
     """Through EposNet's own (dilated) backbone and normalisation, plus the full model's head: the whole photo is a
     'desk' (top-1) and the laptop crop has 'laptop' and 'notebook' in the top 5 (measured: 'laptop' top-1 and
@@ -189,7 +190,7 @@ def test_bad_inputs(tmp_path):
         EposNet(2, 4, backbone="mobilenet_v3_large", weights="imagenet")
     pytest.importorskip("timm")
     with pytest.raises(ValueError, match="output_stride"):
-        EposNet(2, 4, backbone="efficientnet_lite0", output_stride=32)
+        EposNet(2, 4, backbone="efficientnet_lite0", output_stride=4)
     with pytest.raises(ValueError, match="file not found"):
         EposNet(2, 4, backbone="efficientnet_lite0", weights=tmp_path / "missing.pth")
     _weights("efficientnet_lite1")
