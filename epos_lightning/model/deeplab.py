@@ -86,9 +86,10 @@ class EposNet(nn.Module):
             fresh.
         output_stride: stride of the encoder feature. EfficientNet-Lite: 16 (default; a training step costs about
             the same as MobileNetV3's) or 8 (finer; on a 2-thread CPU at 240x320 the forward took 1.5x and the
-            training step about 4x as long as at 16, mostly the backward of the dilated depthwise convolutions);
-            ASPP rates are 12/24/36 scaled by 8 / output_stride. The other backbones have a fixed one (ResNet 8,
-            MobileNetV3 16); ``None`` takes the backbone's default, another value is an error.
+            training step about 4x as long as at 16, mostly the backward of the dilated depthwise convolutions) or
+            32 (the last stages undilated, as the classifier was trained; the demo's training step alone took 0.74x
+            as long as at 16); ASPP rates are 12/24/36 scaled by 8 / output_stride. The other backbones have a fixed
+            one (ResNet 8, MobileNetV3 16); ``None`` takes the backbone's default, another value is an error.
         freeze_bn: keep every batch-norm layer in eval mode (running statistics frozen) while its affine
             parameters stay trainable, as in the paper's training. Training and evaluation then compute the same
             function, and a batch of 1 works. It also trains from random initialisation (a toy overfit with Adam

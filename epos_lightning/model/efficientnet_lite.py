@@ -143,7 +143,7 @@ def lite_stages(model: nn.Module) -> tuple[nn.ModuleList, int, int]:
     """Split a timm EfficientNet-Lite into the five EposNet backbone stages (the classifier head is dropped).
 
     Stage 0: stem and the first block (stride 2); 1: stride 4, the low-level feature; 2: stride 8; 3: stride 16;
-    4: the stride-32 stages (dilated in the encoder). Returns the stages and the channels of stages 1 and 4.
+    4: the stride-32 stages (dilated below output stride 32). Returns the stages and the channels of stages 1 and 4.
     """
     b = model.blocks
     stages = nn.ModuleList([
@@ -151,6 +151,6 @@ def lite_stages(model: nn.Module) -> tuple[nn.ModuleList, int, int]:
         b[1],  # stride 4, 24 ch: the low-level feature
         b[2],  # stride 8
         nn.Sequential(b[3], b[4]),  # stride 16 (dilated at output stride 8)
-        nn.Sequential(b[5], b[6]),  # stride 32 (dilated), 320 ch (352 for lite2)
+        nn.Sequential(b[5], b[6]),  # stride 32 (dilated below output stride 32), 320 ch (352 for lite2)
     ])
     return stages, b[1][-1].bn3.num_features, b[6][-1].bn3.num_features

@@ -115,10 +115,10 @@ def test_frozen_stages():
     assert all(mod.training for mod in stages[2:].modules() if isinstance(mod, torch.nn.BatchNorm2d))
 
 
-def _random_net(m, n):
+def _random_net(m, n, **kwargs):
     torch.manual_seed(0)
     # larger head weights than the 0.01 default, so that the comparison is not trivially small numbers
-    net = EposNet(m, n, backbone=MOBILE, head_init_std=0.5, aspp_dropout=0.0).double().eval()
+    net = EposNet(m, n, backbone=MOBILE, head_init_std=0.5, aspp_dropout=0.0, **kwargs).double().eval()
     with torch.no_grad():
         for head in (net.obj_head, net.frag_head, net.coord_head):
             head.bias.normal_()
@@ -157,8 +157,7 @@ def test_decoder_channels():
     """A narrower decoder: the features and the heads' inputs have its width, and the gathered training path still
     equals the full heads."""
     m, n, c = 3, 4, 32
-    torch.manual_seed(0)
-    net = EposNet(m, n, backbone=MOBILE, decoder_channels=c, head_init_std=0.5, aspp_dropout=0.0).double().eval()
+    net = _random_net(m, n, decoder_channels=c)
     image = torch.rand(2, 3, 32, 48, dtype=torch.float64)
     with torch.no_grad():
         assert net.features(image).shape == (2, c, 8, 12)
