@@ -134,8 +134,10 @@ def test_checkpoints_from_the_console_entry_point(tmp_path, monkeypatch):
 
 
 def test_checkpoint_of_another_object_set_is_refused(refused, tmp_path, monkeypatch):
-    """Same object and fragment counts, other objects: the object-set digest in the checkpoint differs."""
+    """Same object and fragment counts, other objects: the object-set digest in the checkpoint differs; and the
+    same objects with another output stride."""
     from epos_lightning.cli import run_cli
+    from epos_lightning.inference.breakdown import load_weights
 
     monkeypatch.setattr(sys, "argv", ["epos"])
     tiny = ["-c", DEMO, "--data.image_width", "32", "--data.image_height", "32", "--data.num_fragments", "4",
@@ -147,6 +149,14 @@ def test_checkpoint_of_another_object_set_is_refused(refused, tmp_path, monkeypa
     ckpt = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
     refused(["epos", "validate", *tiny, "--data.object_ids", "[3, 4]", "--ckpt_path", str(ckpt)],
             "object_set_digest", "different object set")
+    # The scripts that score a checkpoint (fitter_study, error_breakdown, the learning curve) build the model from
+    # the config and their arguments, then load the weights: the output stride changes no weight's shape, so only
+    # the saved setting tells a checkpoint of another stride. (`epos validate/predict --ckpt_path` take the model's
+    # settings from the checkpoint itself, LightningCLI's behaviour.)
+    same = [*tiny, "--data.object_ids", "[1, 2]"]
+    assert load_weights(run_cli(same, run=False).model, ckpt) == 1
+    with pytest.raises(ValueError, match=r"model\.output_stride is 16 in the checkpoint but 32 in this model"):
+        load_weights(run_cli([*same, "--model.output_stride", "32"], run=False).model, ckpt)
 
 
 def test_photos_and_camera_files(refused, tmp_path):

@@ -208,13 +208,17 @@ class EposModule(LightningModule):
         self.pose_validator = PoseValidation(pose_val_images)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Refuse a checkpoint trained for another object set, fragment count or backbone, naming the setting."""
-        saved = checkpoint.get("hyper_parameters", {})
-        for key in ("num_objects", "num_fragments", "backbone", "object_set_digest"):
-            if saved.get(key) is not None and self.hparams.get(key) is not None and saved[key] != self.hparams[key]:
+        """Refuse a checkpoint trained for another object set, fragment count or network, naming the setting (the
+        output stride changes no weight's shape, so only this check tells a checkpoint of another stride)."""
+        # output stride None (or a checkpoint from before the option) means 16
+        saved, ours = ({**hp, "output_stride": hp.get("output_stride") or 16}
+                       for hp in (checkpoint.get("hyper_parameters", {}), self.hparams))
+        for key in ("num_objects", "num_fragments", "backbone", "object_set_digest", "output_stride",
+                    "decoder_channels"):
+            if saved.get(key) is not None and ours.get(key) is not None and saved[key] != ours[key]:
                 raise ValueError(f"checkpoint: model.{key} is {saved[key]!r} in the checkpoint but "
-                                 f"{self.hparams[key]!r} in this model (a checkpoint of a different object set, "
-                                 "fragment count or backbone)")
+                                 f"{ours[key]!r} in this model (a checkpoint of a different object set, "
+                                 "fragment count or network: pass the setting it was trained with)")
         if "separable" not in saved and "backbone" in saved and self.hparams.separable:
             raise ValueError("checkpoint: it predates the separable ASPP/decoder (model.separable); load it with "
                              "model.separable=false")
