@@ -54,6 +54,20 @@ def test_fit_logs_checkpoints_and_resumes(tmp_path):
         assert f"{'val' if sub == 'validate' else 'test'}/loss" in done.trainer.callback_metrics
 
 
+def test_a_checkpoint_gives_the_network_and_the_arguments_the_rest(tmp_path):
+    """``--ckpt_path``: the network's layout comes from the checkpoint (LightningCLI would take every model setting
+    from it), the inference settings from the arguments."""
+    cli = run_cli(["fit", *tiny(tmp_path, "--trainer.max_steps", "1", "--model.output_stride", "32",
+                               "--model.decoder_channels", "32")])
+    last = Path(cli.trainer.log_dir) / "checkpoints" / "last.ckpt"
+    done = run_cli(["validate", *tiny(tmp_path, "--model.tau_a", "0.3", "--model.fit.max_iterations", "77",
+                                      "--model.pose_validation", "false"), "--ckpt_path", str(last)])
+    hp = done.model.hparams
+    assert (hp.output_stride, hp.decoder_channels) == (32, 32)
+    assert hp.tau_a == 0.3 and done.model.fit_settings.max_iterations == 77 and not hp.pose_validation
+    assert "val/loss" in done.trainer.callback_metrics
+
+
 def fit_recording_samples(tmp_path, name, *extra, ckpt=None):
     """A tiny fit that records its training samples: ([epoch, index], ...), the trainer and its ``last.ckpt``."""
     rec = tmp_path / name
