@@ -25,11 +25,9 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from epos_lightning.data.datamodule import EposDataModule
 from epos_lightning.errors import run_command
-from epos_lightning.lit.module import EposModule
+from epos_lightning.lit.module import NETWORK_LAYOUT, EposModule
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
-#: The model settings a checkpoint gives (``--ckpt_path``): the network's layout, which its weights need.
-CHECKPOINT_NETWORK = ("backbone", "output_stride", "decoder_channels", "separable")
 
 
 def _steps_or_none(max_steps: int) -> int | None:
@@ -78,19 +76,18 @@ class EposCLI(LightningCLI):
 
     def _model_settings_from_arguments(self, config) -> None:
         """With ``--ckpt_path``, Lightning replaces every model setting by the checkpoint's: keep only the network's
-        layout from it (:data:`CHECKPOINT_NETWORK`) and give the rest (thresholds, fitter, losses) back to the config
-        and arguments, so ``epos predict --ckpt_path C --model.fit.max_iterations 1600`` fits with 1600."""
+        layout from it (``NETWORK_LAYOUT``) and give the rest (thresholds, fitter, losses) back to the config and
+        arguments, so ``epos predict --ckpt_path C --model.fit.max_iterations 1600`` fits with 1600."""
         given = getattr(self, "_model_arguments", None)
         if given is None or not config.get("ckpt_path"):
             return
         for key, value in vars(given).items():
-            if key not in CHECKPOINT_NETWORK:
+            if key not in NETWORK_LAYOUT:
                 config.model[key] = value
 
     def before_instantiate_classes(self) -> None:
         config = self.config[self.subcommand] if self.subcommand else self.config
-        if self.subcommand:
-            self._model_settings_from_arguments(config)
+        self._model_settings_from_arguments(config)
         for i, cb in enumerate(config.trainer.get("callbacks") or []):
             out_dir = (cb.get("init_args") or {}).get("out_dir") if hasattr(cb, "get") else None
             if out_dir is not None and Path(out_dir).exists() and not Path(out_dir).is_dir():

@@ -151,8 +151,8 @@ def test_checkpoint_of_another_object_set_is_refused(refused, tmp_path, monkeypa
             "object_set_digest", "different object set")
     # The scripts that score a checkpoint (fitter_study, error_breakdown, the learning curve) build the model from
     # the config and their arguments, then load the weights: the output stride changes no weight's shape, so only
-    # the saved setting tells a checkpoint of another stride. (`epos validate/predict --ckpt_path` take the model's
-    # settings from the checkpoint itself, LightningCLI's behaviour.)
+    # the saved setting tells a checkpoint of another stride. (`epos validate/predict --ckpt_path` take the
+    # network's layout from the checkpoint itself: tests/test_cli.py.)
     same = [*tiny, "--data.object_ids", "[1, 2]"]
     assert load_weights(run_cli(same, run=False).model, ckpt) == 1
     with pytest.raises(ValueError, match=r"model\.output_stride is 16 in the checkpoint but 32 in this model"):

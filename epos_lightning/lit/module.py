@@ -73,6 +73,11 @@ def _factory(value, name: str, what: str):
     return value, spec
 
 
+#: The settings that lay out the network beyond the linked object and fragment counts: what a checkpoint's weights
+#: need (``epos --ckpt_path`` takes them from the checkpoint; a module loading weights refuses other values).
+NETWORK_LAYOUT = ("backbone", "output_stride", "decoder_channels", "separable")
+
+
 class EposModule(LightningModule):
     """EPOS network training and validation.
 
@@ -213,8 +218,7 @@ class EposModule(LightningModule):
         # output stride None (or a checkpoint from before the option) means 16
         saved, ours = ({**hp, "output_stride": hp.get("output_stride") or 16}
                        for hp in (checkpoint.get("hyper_parameters", {}), self.hparams))
-        for key in ("num_objects", "num_fragments", "backbone", "object_set_digest", "output_stride",
-                    "decoder_channels"):
+        for key in ("num_objects", "num_fragments", "object_set_digest", *NETWORK_LAYOUT):
             if saved.get(key) is not None and ours.get(key) is not None and saved[key] != ours[key]:
                 raise ValueError(f"checkpoint: model.{key} is {saved[key]!r} in the checkpoint but "
                                  f"{ours[key]!r} in this model (a checkpoint of a different object set, "
