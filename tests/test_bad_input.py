@@ -155,8 +155,8 @@ def test_checkpoint_of_another_object_set_is_refused(refused, tmp_path, monkeypa
     # network's layout from the checkpoint itself: tests/test_cli.py.)
     same = [*tiny, "--data.object_ids", "[1, 2]"]
     assert load_weights(run_cli(same, run=False).model, ckpt) == 1
-    with pytest.raises(ValueError, match=r"model\.output_stride is 16 in the checkpoint but 32 in this model"):
-        load_weights(run_cli([*same, "--model.output_stride", "32"], run=False).model, ckpt)
+    with pytest.raises(ValueError, match=r"model\.output_stride is 32 in the checkpoint but 16 in this model"):
+        load_weights(run_cli([*same, "--model.output_stride", "16"], run=False).model, ckpt)
 
 
 def test_photos_and_camera_files(refused, tmp_path):
