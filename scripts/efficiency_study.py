@@ -62,6 +62,7 @@ VARIANTS: dict[str, list[str]] = {
     "output stride 8": ["--model.output_stride", "8"],
     "output stride 16 (the demo before 2026-12-24)": ["--model.output_stride", "16"],
     "decoder 128": ["--model.decoder_channels", "128"],
+    "rolled views: 2 per rendered scene": ["--data.views_per_scene", "2"],
     "input 256x192": ["--data.image_width", "256", "--data.image_height", "192"],
     "input 384x288": ["--data.image_width", "384", "--data.image_height", "288"],
     "mobilenet_v3_large (no pretrained weights)": ["--model.backbone", "mobilenet_v3_large",

@@ -51,6 +51,8 @@ class EposDataModule(L.LightningDataModule):
         train_crop: [width, height] of the synthetic training images: windows around the objects of scenes rendered
             at image_width x image_height, ``crops_per_image`` per scene (see ``SyntheticScenes``); validation and
             prediction see whole frames. A side longer than the frame's is the frame's; None: whole frames.
+        views_per_scene: 2 trains on each synthetic scene twice, as rendered and with the camera rolled by 180
+            degrees (exact, almost free; see ``SyntheticScenes``), so a rendered scene serves two training images.
         augment: photometric augmentation of training batches (kornia), with its strengths below.
         use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
         fragment_cache_dir: where fragments are cached (default: the ``fragments/`` folder of a prepared objects
@@ -75,7 +77,7 @@ class EposDataModule(L.LightningDataModule):
                  min_visib_fract: float = 0.1, seed: int = 0, fragment_cache_dir: str | None = None,
                  predict_source: str | None = None, predict_camera: str | None = None,
                  predict_targets: dict[int, int] | None = None, backgrounds_dir: str | None = None,
-                 train_crop: tuple[int, int] | None = None, crops_per_image: int = 1):
+                 train_crop: tuple[int, int] | None = None, crops_per_image: int = 1, views_per_scene: int = 1):
         super().__init__()
         if num_fragments < 1:
             raise ValueError(f"num_fragments: expected a positive integer, got {num_fragments}")
@@ -84,6 +86,9 @@ class EposDataModule(L.LightningDataModule):
         if crops_per_image < 1 or (crops_per_image > 1 and train_crop is None):
             raise ValueError(f"crops_per_image: expected 1, or a positive integer with train_crop, got "
                              f"{crops_per_image}")
+        if views_per_scene not in (1, 2) or (views_per_scene == 2 and train_source != "synthetic"):
+            raise ValueError(f"views_per_scene: expected 1, or 2 with synthetic training scenes (the scene and its "
+                             f"180-degree roll), got {views_per_scene} (train_source {train_source!r})")
         if train_crop is not None:
             if train_source != "synthetic":
                 raise ValueError(f"train_crop: windows are drawn from synthetic scenes only, but train_source is "
@@ -115,6 +120,7 @@ class EposDataModule(L.LightningDataModule):
         self.fragment_cache_dir = fragment_cache_dir
         self.backgrounds_dir = backgrounds_dir
         self.train_crop, self.crops_per_image = train_crop, int(crops_per_image)
+        self.views_per_scene = int(views_per_scene)
         # Checked now, not at the first rendered sample: a bad folder fails before the model is built.
         self.backgrounds = PhotoBackgrounds(backgrounds_dir) if backgrounds_dir is not None else None
         self.predict_source, self.predict_camera = predict_source, predict_camera
@@ -195,7 +201,7 @@ class EposDataModule(L.LightningDataModule):
 
     # ----- datasets -----
     def _dataset(self, source: str, split: str, samples: int, seed: int, crop: tuple[int, int] | None = None,
-                 crops_per_image: int = 1):
+                 crops_per_image: int = 1, views_per_scene: int = 1):
         common = dict(width=self.image_width, height=self.image_height, stride=self.stride,
                       max_instances=self.max_instances, min_visib_fract=self.min_visib_fract)
         if source == "synthetic":
@@ -203,7 +209,7 @@ class EposDataModule(L.LightningDataModule):
                                    objects_per_image=self.objects_per_image, distance_mm=self.distance_mm,
                                    object_size=self.object_size,
                                    seed=seed, backgrounds=self.backgrounds, crop=crop,
-                                   crops_per_image=crops_per_image, **common)
+                                   crops_per_image=crops_per_image, views_per_scene=views_per_scene, **common)
         ds = BopScenes(source, self.models, self.fragments, split=split, use_masks_visib=self.use_masks_visib,
                        **common)
         if samples and samples < len(ds):
@@ -213,7 +219,7 @@ class EposDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if stage in (None, "fit") and self.train_set is None:
             self.train_set = self._dataset(self.train_source, self.train_split, self.train_samples, self.seed,
-                                           self.train_crop, self.crops_per_image)
+                                           self.train_crop, self.crops_per_image, self.views_per_scene)
         if stage in (None, "fit", "validate", "test") and self.val_set is None and self.val_source is not None:
             # A different seed stream keeps synthetic validation scenes apart from training scenes.
             self.val_set = self._dataset(self.val_source, self.val_split, self.val_samples, self.seed + 10_000)
@@ -222,8 +228,8 @@ class EposDataModule(L.LightningDataModule):
         # Workers are spawned, not forked: a process that already holds a GL context (the main process renders
         # pose overlays) makes forked workers hang when they open their own.
         sampler, drop_last = None, shuffle and len(ds) >= self.batch_size
-        if shuffle:  # a seeded order, resumable mid-epoch; the windows of a scene stay together
-            sampler, shuffle = TrainingOrder(len(ds), getattr(ds, "crops_per_image", 1), self.seed), False
+        if shuffle:  # a seeded order, resumable mid-epoch; the samples of one rendered scene stay together
+            sampler, shuffle = TrainingOrder(len(ds), getattr(ds, "group", 1), self.seed), False
         return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, sampler=sampler,
                           num_workers=self.num_workers, drop_last=drop_last,
                           persistent_workers=self.persistent_workers, pin_memory=torch.cuda.is_available(),

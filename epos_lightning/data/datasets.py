@@ -123,6 +123,11 @@ class SyntheticScenes(_GTDataset):
             frames; more of each window is foreground, and one render serves several windows. Samples
             ``k * crops_per_image .. + crops_per_image - 1`` are the windows of scene ``k`` (the last rendered
             scene is kept, so keep them together: :class:`TrainingOrder`). None: whole frames.
+        views_per_scene: 1, or 2 for a second view of each rendered scene: the camera rolled by 180 degrees about
+            its optical axis (:func:`roll_180`), an exact view of the same scene at the cost of flipping arrays, in
+            which every object has another pose relative to the camera (in-distribution, as the object rotations
+            are uniform). Samples ``k * g .. + g - 1`` (``g = crops_per_image * views_per_scene``) come from scene
+            ``k``: first the windows of the scene as rendered, then those of the rolled view.
     """
 
     def __init__(self, models: list[ObjectModel], fragments: list[Fragments], num_samples: int = 1000,
@@ -130,7 +135,8 @@ class SyntheticScenes(_GTDataset):
                  distance_mm: tuple[float, float] | None = None, focal_px: float | None = None, seed: int = 0,
                  max_instances: int = 16, min_visib_fract: float = 0.1, repeat_objects: bool = False,
                  backgrounds: PhotoBackgrounds | None = None, crop: tuple[int, int] | None = None,
-                 crops_per_image: int = 1, object_size: tuple[float, float] = OBJECT_SIZE):
+                 crops_per_image: int = 1, object_size: tuple[float, float] = OBJECT_SIZE,
+                 views_per_scene: int = 1):
         super().__init__(models, fragments, width, height, stride, max_instances, min_visib_fract)
         if crop is not None:
             crop = (int(crop[0]), int(crop[1]))
@@ -139,7 +145,11 @@ class SyntheticScenes(_GTDataset):
                                  f"multiples of the stride {stride}, got {crop[0]}x{crop[1]}")
         if crops_per_image < 1:
             raise ValueError(f"crops_per_image: expected a positive integer, got {crops_per_image}")
+        if views_per_scene not in (1, 2):
+            raise ValueError(f"views_per_scene: expected 1 or 2 (the scene and its 180-degree roll), got "
+                             f"{views_per_scene}")
         self.crop, self.crops_per_image = crop, int(crops_per_image) if crop is not None else 1
+        self.views_per_scene = int(views_per_scene)
         self._scene: tuple[int, dict] | None = None  # the last rendered scene (index, sample) of this process
         if not 1 <= objects_per_image[0] <= objects_per_image[1] <= max_instances:
             raise ValueError(f"objects_per_image: need 1 <= min <= max <= max_instances, got {objects_per_image}")
@@ -159,12 +169,18 @@ class SyntheticScenes(_GTDataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not 0 <= index < self.num_samples:
             raise IndexError(index)
-        if self.crop is None:
+        if self.group == 1:
             return self.scene(index)
-        k, j = divmod(index, self.crops_per_image)
+        k, j = divmod(index, self.group)
         if self._scene is None or self._scene[0] != k:
             self._scene = (k, self.scene(k))
-        return self.window(self._scene[1], np.random.default_rng([self.seed, k, j, 1]))
+        sample = self._scene[1] if j < self.crops_per_image else roll_180(self._scene[1])
+        return sample if self.crop is None else self.window(sample, np.random.default_rng([self.seed, k, j, 1]))
+
+    @property
+    def group(self) -> int:
+        """How many consecutive samples come from one rendered scene (keep them together: :class:`TrainingOrder`)."""
+        return self.crops_per_image * self.views_per_scene
 
     def scene(self, k: int) -> dict[str, torch.Tensor]:
         """The whole rendered scene ``k``."""
@@ -196,6 +212,30 @@ class SyntheticScenes(_GTDataset):
         out["K"][0, 2] -= x0
         out["K"][1, 2] -= y0
         return out
+
+
+def roll_180(sample: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The sample as seen by its camera rolled by 180 degrees about the optical axis: exact, not resampled.
+
+    The roll maps pixel (u, v) to (W - 1 - u, H - 1 - v) when the principal point moves to (W - 1 - cx, H - 1 - cy),
+    so the image, depth and the GT maps at the stride are flipped in both axes (cell centres map onto cell centres
+    as the sides are multiples of the stride), the fragment labels and coordinates keep their values (they live on
+    the models), and each pose becomes ``diag(-1, -1, 1) (R, t)``. Visibility is unchanged (the frame maps onto
+    itself); the depth values too."""
+    out = dict(sample)
+    out["image"] = sample["image"].flip(1, 2)
+    for key in ("depth_mm", "obj_label", "frag_label", "frag_coords"):
+        out[key] = sample[key].flip(0, 1)
+    H, W = sample["image"].shape[1:]
+    K = sample["K"].clone()
+    K[0, 2], K[1, 2] = W - 1 - K[0, 2], H - 1 - K[1, 2]
+    out["K"] = K
+    roll = torch.tensor([-1.0, -1.0, 1.0])
+    valid = sample["gt_valid"]
+    out["gt_R"], out["gt_t"] = sample["gt_R"].clone(), sample["gt_t"].clone()
+    out["gt_R"][valid] = roll[:, None] * sample["gt_R"][valid]
+    out["gt_t"][valid] = roll * sample["gt_t"][valid]
+    return out
 
 
 class TrainingOrder(Sampler[int]):

@@ -232,6 +232,45 @@ def test_crop_windows_are_slices_of_the_whole_scene(objects, monkeypatch):
         SyntheticScenes(models, frags, width=160, height=120, crop=(62, 48))
 
 
+def test_rolled_view_is_the_renderers_view_from_the_rolled_camera(objects, monkeypatch):
+    """views_per_scene 2: the second view of a scene is what the renderer gives for the camera rolled by 180
+    degrees (the returned poses and K, rendered directly), from the first view's render; with windows, the rolled
+    view's windows come after the scene's."""
+    models, frags = objects
+    kw = dict(num_samples=8, width=160, height=120, objects_per_image=(3, 5), distance_mm=(300, 600), seed=7)
+    ds = SyntheticScenes(models, frags, views_per_scene=2, **kw)
+    renders = []
+    scene = ds.scene
+    monkeypatch.setattr(ds, "scene", lambda k: renders.append(k) or scene(k))
+    for k in range(2):
+        a, b = ds[2 * k], ds[2 * k + 1]
+        assert torch.equal(b["image"], a["image"].flip(1, 2))
+        assert torch.allclose(b["K"][:2, 2], torch.tensor([159.0, 119.0]) - a["K"][:2, 2])
+        n = int(b["gt_valid"].sum())
+        insts = [Instance(int(b["gt_obj"][i]), b["gt_R"][i].double().numpy(), b["gt_t"][i].double().numpy())
+                 for i in range(n)]
+        direct = render_gt_maps(ds.renderer, b["K"].double().numpy(), insts, frags, 160, 120, 4,
+                                visib_fract=b["gt_visib"][:n].numpy())
+        fg = direct.obj_label > 0
+        assert fg.float().mean() > 0.05
+        assert (direct.obj_label == b["obj_label"]).float().mean() > 0.99  # float32 poses may flip boundary cells
+        same = (direct.frag_label == b["frag_label"]) & fg & (b["obj_label"] == direct.obj_label)
+        assert same.sum() > 0.98 * fg.sum()
+        assert torch.allclose(direct.frag_coords[same], b["frag_coords"][same], atol=1e-3)
+        depth = ds.renderer.render(b["K"].double().numpy(), insts, 160, 120).depth_mm
+        on = (depth > 0) & (b["depth_mm"].numpy() > 0)
+        assert on.mean() > 0.05 and np.abs(depth[on] - b["depth_mm"].numpy()[on]).max() < 0.05
+        assert torch.equal(b["gt_R"][n:], a["gt_R"][n:])  # padding untouched
+    assert renders == [0, 1]  # one render serves both views
+    win = SyntheticScenes(models, frags, views_per_scene=2, crop=(64, 48), crops_per_image=2, **kw)
+    assert win.group == 4 and len({tuple(win[i]["gt_t"][0].tolist()) for i in range(4)}) == 2
+    assert torch.equal(win[2]["gt_t"][0], -win[0]["gt_t"][0] * torch.tensor([1.0, 1.0, -1.0]))
+    with pytest.raises(ValueError, match="views_per_scene"):
+        SyntheticScenes(models, frags, views_per_scene=3, **kw)
+    with pytest.raises(ValueError, match="views_per_scene"):
+        EposDataModule(train_source="/data/bop/lmo", views_per_scene=2)
+
+
 def test_training_order_keeps_windows_together_and_resumes_mid_epoch():
     from epos_lightning.data.datasets import TrainingOrder
 
