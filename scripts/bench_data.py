@@ -3,9 +3,12 @@
 For 1 and 5 objects per image at 640x480 it prints
   * the pyrender depth-only render of the scene at 640x480 (the floor any renderer-based GT pays),
   * our GT maps (render_gt_maps at stride 4): total ms, of which rendering, and the rest "on top of rendering",
-  * samples/s of both datasets with 1 and 2 DataLoader workers (after worker start-up).
+  * samples/s of both datasets with 1 and 2 DataLoader workers (after worker start-up),
+  * a training sample of the demo (320x240, 6-10 objects) with our renderer, which keeps each mesh uploaded to GL,
+    against pyrender's own per-frame upload (the GL buffers of the meshes a frame lacks freed, uploaded again
+    when a later frame has them): ms per sample and the ratio, in one process, the two alternating.
 
-    python scripts/bench_data.py [--images 24] [--width 640 --height 480]
+    python scripts/bench_data.py [--images 24] [--width 640 --height 480] [--uploads-only]
 """
 
 from __future__ import annotations
@@ -76,16 +79,52 @@ def throughput(ds, workers: int, n: int) -> float:
     return count / (time.perf_counter() - t0)
 
 
+def upload_comparison(models, frags, reps: int, rounds: int = 3) -> tuple[float, float]:
+    """ms per demo training sample (SyntheticScenes.scene): meshes kept uploaded (ours), pyrender's upload."""
+    import pyrender
+
+    kw = dict(num_samples=10**6, width=320, height=240, objects_per_image=(6, 10), object_size=(0.2, 0.5))
+    ours, theirs = SyntheticScenes(models, frags, **kw), SyntheticScenes(models, frags, **kw)
+    inner = type(ours.renderer._context(320, 240).renderer._renderer)
+    kept = inner.__dict__["_update_context"], inner.__dict__["delete"]
+    default = pyrender.renderer.Renderer._update_context, pyrender.renderer.Renderer.delete
+
+    def use(methods):
+        inner._update_context, inner.delete = methods
+
+    times = {True: [], False: []}
+    try:
+        for r in range(rounds + 1):  # round 0 warms both up
+            for keep, ds in ((True, ours), (False, theirs)):
+                use(kept if keep else default)
+                t0 = time.perf_counter()
+                for k in range(r * reps, (r + 1) * reps):
+                    ds.scene(k)
+                if r:
+                    times[keep].append((time.perf_counter() - t0) / reps)
+    finally:
+        use(kept)
+    return float(np.median(times[True])) * 1e3, float(np.median(times[False])) * 1e3
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", type=int, default=24, help="images per measurement")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fragments", type=int, default=64)
+    p.add_argument("--uploads-only", action="store_true", help="only the comparison of mesh uploads")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     models = procedural_objects()
     frags = [load_or_compute_fragments(m.vertices, a.fragments) for m in models]
+    ours, theirs = upload_comparison(models, frags, a.images)
+    print(f"demo training sample (320x240, 6-10 objects, {a.fragments} fragments, 1 core), median of 3 rounds of "
+          f"{a.images}: meshes kept uploaded {ours:.1f} ms, pyrender's per-frame upload {theirs:.1f} ms: "
+          f"ours / pyrender's {ours / theirs:.2f}")
+    if a.uploads_only:
+        return
+    print()
     W, H = a.width, a.height
     print(f"GT maps at stride 4 for {W}x{H} images, {a.fragments} fragments, 1 core (torch threads = 1)")
     print(f"{'objects':>7} | {'pyrender depth 640x480 (floor)':>30} | {'GT maps total':>13} | "

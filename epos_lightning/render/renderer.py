@@ -67,11 +67,28 @@ _dropped: list = []  # (pid, offscreen renderer) that the garbage collector foun
 def _offscreen_class(pyrender):
     """pyrender's OffscreenRenderer, whose finaliser only queues it for :func:`_free_dropped`, and whose inner
     renderer has none (pyrender's frees its shaders in whatever context is current; ``delete()`` frees them in
-    their own)."""
+    their own) and keeps the meshes it has uploaded until it is deleted: pyrender frees the GL buffers of every
+    mesh (and texture) that the frame's scene lacks and uploads them again when a later frame has them, which is
+    most frames here (a scene holds some of the objects; a visibility render one of them)."""
 
     class _Inner(pyrender.renderer.Renderer):
         def __del__(self):
             pass
+
+        def _update_context(self, scene, flags):
+            # pyrender uploads scene - self._meshes and frees self._meshes - scene: present it with what is
+            # uploaded and in this scene, so it uploads only what is new and frees nothing.
+            meshes = scene.meshes
+            textures = {t for m in meshes for p in m.primitives for t in p.material.textures}
+            up_meshes, up_textures = getattr(self, "_uploaded", (set(), set()))
+            self._meshes, self._mesh_textures = up_meshes & meshes, up_textures & textures
+            self._uploaded = (up_meshes | meshes, up_textures | textures)
+            super()._update_context(scene, flags)
+
+        def delete(self):
+            self._meshes, self._mesh_textures = getattr(self, "_uploaded", (self._meshes, self._mesh_textures))
+            self._uploaded = (set(), set())
+            super().delete()
 
     class _Offscreen(pyrender.OffscreenRenderer):
         def _create(self):

@@ -165,3 +165,34 @@ def test_a_renderer_collected_mid_render_does_not_break_another(monkeypatch):
     assert np.array_equal(out.instance, expected.instance) and np.array_equal(out.rgb, expected.rgb)
     fresh.render(Ks, inst, W, H)  # the dropped context is freed outside any frame
     assert platform._context is None
+
+
+def test_meshes_stay_uploaded_across_frames_that_lack_them(monkeypatch):
+    """A frame without some of the meshes does not free their GL buffers, and a later frame with them does not
+    upload them again (pyrender's default does both, every frame); the oracle for what is drawn is a fresh
+    renderer, whose first frame uploads everything."""
+    from epos_lightning.render.gl import import_pyrender
+
+    meshes = [trimesh.creation.box(extents=(50.0, 40.0, 30.0)), trimesh.creation.icosphere(radius=25.0),
+              trimesh.creation.cylinder(radius=15.0, height=60.0)]
+    scenes = [[Instance(0, np.eye(3), np.array([-30.0, 0.0, 450.0])), Instance(2, np.eye(3), np.array([40, 5, 500.0]))],
+              [Instance(1, np.eye(3), np.array([0.0, 10.0, 420.0]))],
+              [Instance(2, _random_rotation(np.random.default_rng(1)), np.array([10.0, 0.0, 480.0])),
+               Instance(0, np.eye(3), np.array([-40.0, -20.0, 520.0]))]]
+    primitive = import_pyrender().primitive.Primitive
+    uploads, deletes = [], []
+    add, delete = primitive._add_to_context, primitive.delete
+    monkeypatch.setattr(primitive, "_add_to_context", lambda self: uploads.append(id(self)) or add(self))
+    monkeypatch.setattr(primitive, "delete", lambda self: deletes.append(id(self)) or delete(self))
+    renderer = Renderer(meshes)
+    for _ in range(2):
+        for scene in scenes:
+            out = renderer.render(Ks, scene, W, H, rgb=True)
+            expected = Renderer(meshes).render(Ks, scene, W, H, rgb=True)
+            assert np.array_equal(out.instance, expected.instance) and np.array_equal(out.rgb, expected.rgb)
+            assert np.array_equal(out.depth_mm, expected.depth_mm)
+    kept = {id(p) for m in renderer._contexts[(W, H)].meshes for p in m.primitives}
+    assert sorted(u for u in uploads if u in kept) == sorted(kept)  # each uploaded once, in six frames
+    assert not kept & set(deletes)
+    renderer.delete()
+    assert kept <= set(deletes)  # freed with the renderer
