@@ -6,14 +6,17 @@ For 1 and 5 objects per image at 640x480 it prints
   * samples/s of both datasets with 1 and 2 DataLoader workers (after worker start-up),
   * a training sample of the demo (320x240, 6-10 objects) with our renderer, which keeps each mesh uploaded to GL,
     against pyrender's own per-frame upload (the GL buffers of the meshes a frame lacks freed, uploaded again
-    when a later frame has them): ms per sample and the ratio, in one process, the two alternating.
+    when a later frame has them), and with the visibility renders grouped (instances with disjoint boxes rendered
+    "alone" together) against one render per instance: ms per sample and the ratio, in one process, the two
+    alternating.
 
-    python scripts/bench_data.py [--images 24] [--width 640 --height 480] [--uploads-only]
+    python scripts/bench_data.py [--images 24] [--width 640 --height 480] [--uploads-only | --visibility-only]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 import time
@@ -28,6 +31,7 @@ from epos_lightning.data.synthesize import write_bop_dataset
 from epos_lightning.errors import run_command
 from epos_lightning.objects.fragments import load_or_compute_fragments
 from epos_lightning.objects.procedural import procedural_objects
+from epos_lightning.render import gt_maps
 from epos_lightning.render.gt_maps import render_gt_maps
 from epos_lightning.render.renderer import Renderer
 
@@ -79,32 +83,49 @@ def throughput(ds, workers: int, n: int) -> float:
     return count / (time.perf_counter() - t0)
 
 
-def upload_comparison(models, frags, reps: int, rounds: int = 3) -> tuple[float, float]:
-    """ms per demo training sample (SyntheticScenes.scene): meshes kept uploaded (ours), pyrender's upload."""
-    import pyrender
-
+def demo_sample_ms(variants: dict, reps: int, models, frags, rounds: int = 3) -> dict[str, float]:
+    """ms per demo training sample (``SyntheticScenes.scene``, 320x240, 6-10 objects) under each variant: a name and
+    a context manager factory that sets it up for the variant's dataset. One dataset per variant, the variants
+    alternating: the median of ``rounds`` rounds of ``reps`` samples after a round of warm-up."""
     kw = dict(num_samples=10**6, width=320, height=240, objects_per_image=(6, 10), object_size=(0.2, 0.5))
-    ours, theirs = SyntheticScenes(models, frags, **kw), SyntheticScenes(models, frags, **kw)
-    inner = type(ours.renderer._context(320, 240).renderer._renderer)
-    kept = inner.__dict__["_update_context"], inner.__dict__["delete"]
-    default = pyrender.renderer.Renderer._update_context, pyrender.renderer.Renderer.delete
-
-    def use(methods):
-        inner._update_context, inner.delete = methods
-
-    times = {True: [], False: []}
-    try:
-        for r in range(rounds + 1):  # round 0 warms both up
-            for keep, ds in ((True, ours), (False, theirs)):
-                use(kept if keep else default)
+    sets = {name: SyntheticScenes(models, frags, **kw) for name in variants}
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for r in range(rounds + 1):
+        for name, use in variants.items():
+            with use(sets[name]):
                 t0 = time.perf_counter()
                 for k in range(r * reps, (r + 1) * reps):
-                    ds.scene(k)
+                    sets[name].scene(k)
                 if r:
-                    times[keep].append((time.perf_counter() - t0) / reps)
+                    times[name].append((time.perf_counter() - t0) / reps)
+    return {name: float(np.median(t)) * 1e3 for name, t in times.items()}
+
+
+@contextlib.contextmanager
+def pyrender_uploads(ds: SyntheticScenes):
+    """pyrender's own per-frame upload (the GL buffers of the meshes a frame lacks freed, uploaded again later)
+    instead of our renderer's kept meshes."""
+    import pyrender
+
+    inner = type(ds.renderer._context(ds.width, ds.height).renderer._renderer)
+    kept = inner.__dict__["_update_context"], inner.__dict__["delete"]
+    inner._update_context, inner.delete = pyrender.renderer.Renderer._update_context, pyrender.renderer.Renderer.delete
+    try:
+        yield
     finally:
-        use(kept)
-    return float(np.median(times[True])) * 1e3, float(np.median(times[False])) * 1e3
+        inner._update_context, inner.delete = kept
+
+
+@contextlib.contextmanager
+def one_visibility_render_per_instance(ds: SyntheticScenes):
+    """Every instance that needs its alone-render gets a render of its own, instead of the grouped renders of
+    instances with disjoint boxes."""
+    grouped = gt_maps._disjoint_groups
+    gt_maps._disjoint_groups = lambda boxes, indices: [[k] for k in indices]
+    try:
+        yield
+    finally:
+        gt_maps._disjoint_groups = grouped
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -114,15 +135,23 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fragments", type=int, default=64)
     p.add_argument("--uploads-only", action="store_true", help="only the comparison of mesh uploads")
+    p.add_argument("--visibility-only", action="store_true", help="only the comparison of the visibility renders")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     models = procedural_objects()
     frags = [load_or_compute_fragments(m.vertices, a.fragments) for m in models]
-    ours, theirs = upload_comparison(models, frags, a.images)
-    print(f"demo training sample (320x240, 6-10 objects, {a.fragments} fragments, 1 core), median of 3 rounds of "
-          f"{a.images}: meshes kept uploaded {ours:.1f} ms, pyrender's per-frame upload {theirs:.1f} ms: "
-          f"ours / pyrender's {ours / theirs:.2f}")
-    if a.uploads_only:
+    head = f"demo training sample (320x240, 6-10 objects, {a.fragments} fragments, 1 core), median of 3 rounds of " \
+           f"{a.images}"
+    if not a.visibility_only:
+        ms = demo_sample_ms({"ours": contextlib.nullcontext, "pyrender": pyrender_uploads}, a.images, models, frags)
+        print(f"{head}: meshes kept uploaded {ms['ours']:.1f} ms, pyrender's per-frame upload {ms['pyrender']:.1f} "
+              f"ms: ours / pyrender's {ms['ours'] / ms['pyrender']:.2f}")
+    if not a.uploads_only:
+        ms = demo_sample_ms({"grouped": contextlib.nullcontext, "single": one_visibility_render_per_instance},
+                            a.images, models, frags)
+        print(f"{head}: visibility renders grouped {ms['grouped']:.1f} ms, one per instance {ms['single']:.1f} ms: "
+              f"grouped / one per instance {ms['grouped'] / ms['single']:.2f}")
+    if a.uploads_only or a.visibility_only:
         return
     print()
     W, H = a.width, a.height

@@ -57,14 +57,41 @@ def _projected_boxes(renderer: Renderer, K: np.ndarray, instances: list[Instance
     return boxes
 
 
-def render_alone_on_large_canvas(renderer: Renderer, K: np.ndarray, inst: Instance, width: int,
-                                 height: int) -> np.ndarray:
-    """(3H, 3W) bool silhouette of one instance rendered alone on a canvas three times the image size, the image
-    in its middle (BOP's ``calc_gt_info``: truncated parts count)."""
+def render_on_large_canvas(renderer: Renderer, K: np.ndarray, instances: list[Instance], width: int,
+                           height: int) -> np.ndarray:
+    """(3H, 3W) int instance map (index into ``instances``, -1 = none) of the instances rendered on a canvas three
+    times the image size, the image in its middle (BOP's ``calc_gt_info``: truncated parts count)."""
     K_big = np.array(K, dtype=np.float64)
     K_big[0, 2] += width
     K_big[1, 2] += height
-    return renderer.render(K_big, [inst], 3 * width, 3 * height).instance >= 0
+    return renderer.render(K_big, instances, 3 * width, 3 * height).instance
+
+
+def render_alone_on_large_canvas(renderer: Renderer, K: np.ndarray, inst: Instance, width: int,
+                                 height: int) -> np.ndarray:
+    """(3H, 3W) bool silhouette of one instance rendered alone on the large canvas (:func:`render_on_large_canvas`)."""
+    return render_on_large_canvas(renderer, K, [inst], width, height) >= 0
+
+
+def _boxes_overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """(N,) bool: which of the (N, 4) rectangles touch or overlap ``box``."""
+    return ((others[:, 0] <= box[2]) & (others[:, 2] >= box[0]) & (others[:, 1] <= box[3])
+            & (others[:, 3] >= box[1]))
+
+
+def _disjoint_groups(boxes: np.ndarray, indices: list[int]) -> list[list[int]]:
+    """Split ``indices`` into groups whose boxes, grown by a pixel (against rounding in the rasteriser), are
+    pairwise disjoint (first fit, in order)."""
+    grown = boxes + np.array([-1.0, -1.0, 1.0, 1.0])
+    groups: list[list[int]] = []
+    for k in indices:
+        for g in groups:
+            if not _boxes_overlap(grown[k], grown[g]).any():
+                g.append(k)
+                break
+        else:
+            groups.append([k])
+    return groups
 
 
 def visibility_fractions(renderer: Renderer, K: np.ndarray, instances: list[Instance], width: int, height: int,
@@ -72,24 +99,29 @@ def visibility_fractions(renderer: Renderer, K: np.ndarray, instances: list[Inst
     """BOP-style visibility of each instance: visible pixels in ``instance_map`` (the joint render at this K and
     size) over its pixels when rendered alone on a 3x larger canvas (so truncated parts count).
 
-    An instance whose projected 3D box lies inside the image and overlaps no other instance's box can be neither
-    occluded nor truncated: its fraction is 1 without the extra render.
+    Every pixel an instance covers lies in the image rectangle of its projected 3D box. So an instance whose box
+    lies inside the image and overlaps no other instance's box can be neither occluded nor truncated: its fraction
+    is 1 without a render. The others are rendered "alone" several at a time, in groups whose boxes are pairwise
+    disjoint: no pixel of one can be covered by another, so each instance's count is the one it has alone.
     """
     K = np.asarray(K, dtype=np.float64)
     boxes = _projected_boxes(renderer, K, instances)
     visible = np.bincount(instance_map[instance_map >= 0].ravel(), minlength=len(instances))
     fr = np.zeros(len(instances), dtype=np.float32)
-    for k, inst in enumerate(instances):
+    rest = []
+    for k in range(len(instances)):
         b = boxes[k]
-        others = np.delete(boxes, k, axis=0)
-        overlaps = ((others[:, 0] <= b[2]) & (others[:, 2] >= b[0]) & (others[:, 1] <= b[3])
-                    & (others[:, 3] >= b[1])).any()
+        overlaps = _boxes_overlap(b, np.delete(boxes, k, axis=0)).any()
         inside = b[0] >= 0.5 and b[1] >= 0.5 and b[2] <= width - 1.5 and b[3] <= height - 1.5
         if inside and not overlaps:
             fr[k] = 1.0 if visible[k] > 0 else 0.0
-            continue
-        n_all = int(render_alone_on_large_canvas(renderer, K, inst, width, height).sum())
-        fr[k] = visible[k] / n_all if n_all > 0 else 0.0
+        else:
+            rest.append(k)
+    for group in _disjoint_groups(boxes, rest):
+        ids = render_on_large_canvas(renderer, K, [instances[k] for k in group], width, height)
+        n_all = np.bincount(ids[ids >= 0].ravel(), minlength=len(group))
+        for j, k in enumerate(group):
+            fr[k] = visible[k] / n_all[j] if n_all[j] > 0 else 0.0
     return fr
 
 

@@ -7,10 +7,17 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from epos_lightning.geometry.camera import output_pixel_centers, project_points, transform_points
+from epos_lightning.data.scenes import sample_instances
+from epos_lightning.geometry.camera import (
+    output_pixel_centers,
+    project_points,
+    scale_intrinsics_to_stride,
+    transform_points,
+)
 from epos_lightning.objects import furthest_point_fragments
 from epos_lightning.objects.procedural import procedural_objects
-from epos_lightning.render import Instance, Renderer, render_gt_maps
+from epos_lightning.render import Instance, Renderer, gt_maps, render_gt_maps, visibility_fractions
+from epos_lightning.render.gt_maps import render_alone_on_large_canvas
 
 pytestmark = pytest.mark.render
 
@@ -111,7 +118,6 @@ def test_visibility_shortcut_equals_rendering():
     insts = [Instance(0, np.eye(3), np.array([-150.0, 0.0, 800.0])), Instance(1, np.eye(3), np.array([150.0, 0, 800]))]
     gt = render_gt_maps(renderer, K, insts, frags, W, H, stride=S)
     assert gt.visib_fract.tolist() == [1.0, 1.0]
-    from epos_lightning.geometry.camera import scale_intrinsics_to_stride
 
     Ks = scale_intrinsics_to_stride(torch.tensor(K), S).numpy()
     Kb = Ks.copy()
@@ -119,3 +125,42 @@ def test_visibility_shortcut_equals_rendering():
     for k, inst in enumerate(insts):
         alone = (renderer.render(Kb, [inst], 3 * W // S, 3 * H // S).instance >= 0).sum()
         assert (gt.instance == k).sum() == alone
+
+
+def test_grouped_visibility_renders_equal_one_render_per_instance(monkeypatch):
+    """Crowded, truncated scenes (the demo's training scenes): the fractions from the grouped renders equal those
+    from rendering every instance alone, with less than half the renders that one per instance needs."""
+    models = procedural_objects()
+    renderer = Renderer([m.mesh for m in models])
+    K_in = np.array([[286.2, 0.0, 159.5], [0.0, 286.8, 119.5], [0.0, 0.0, 1.0]])  # 320x240
+    w, h = 320 // S, 240 // S
+    Ks = scale_intrinsics_to_stride(torch.tensor(K_in), S).numpy()
+    rng = np.random.default_rng(7)
+    calls = {"grouped": 0, "single": 0}
+    partial = 0
+    original = renderer.render
+
+    def fractions(insts, joint, mode):
+        def counting(*args, **kwargs):
+            calls[mode] += 1
+            return original(*args, **kwargs)
+
+        with monkeypatch.context() as m:
+            m.setattr(renderer, "render", counting)
+            if mode == "single":
+                m.setattr(gt_maps, "_disjoint_groups", lambda boxes, indices: [[k] for k in indices])
+            return visibility_fractions(renderer, Ks, insts, w, h, joint)
+
+    for _ in range(6):
+        insts = sample_instances(rng, len(models), K_in, 320, 240, 10, diameters=[m.diameter for m in models],
+                                 repeat_objects=True, object_size=(0.2, 0.5))
+        joint = renderer.render(Ks, insts, w, h).instance
+        fr = fractions(insts, joint, "grouped")
+        np.testing.assert_array_equal(fr, fractions(insts, joint, "single"))
+        visible = np.bincount(joint[joint >= 0].ravel(), minlength=len(insts))
+        for k, inst in enumerate(insts):
+            n_all = render_alone_on_large_canvas(renderer, Ks, inst, w, h).sum()
+            assert fr[k] == np.float32(visible[k] / n_all if n_all else 0.0), k
+        partial += int((fr < 1).sum())
+    assert partial >= 5  # occluded or truncated instances were there to be rendered
+    assert calls["grouped"] < calls["single"] / 2, calls
