@@ -6,9 +6,9 @@
 # 2026-12-24). Per image it learns less (the learning curves: 36.9 against 43.4 at 8,000 images), so it suits this
 # 20-minute budget, not longer training (--model.output_stride 16). `make demo` trains it for 20 minutes on 2 cores:
 # max_time is the budget, and the learning rate decays to 0 at it (model.decay_by_time), so a slow machine trains
-# fewer steps of the same schedule and a fast one uses all its time; max_steps (2500) is only a cap, above the fastest
-# 20 minutes to expect (1414 steps at stride 16 measured, and stride 32 trained 1.14-1.44x the steps of 16). One epoch
-# is the whole run (train_samples = max_steps * batch_size). The fitter draws the paper's 400 hypotheses per instance
+# fewer steps of the same schedule and a fast one uses all its time; max_steps (4000) is only a cap, well above the
+# fastest 20 minutes measured (2105 steps, 7.07 images/s, 2026-12-24), so that a faster machine trains all 20 minutes
+# too. One epoch is the whole run (train_samples = max_steps * batch_size). The fitter draws the paper's 400 hypotheses per instance
 # and, where the best pose so far explains few correspondences, up to 3600 more (fit_poses' adaptive
 # extra_iterations): at this stage of training few correspondences are correct, and scripts/fitter_study.py measured
 # AR 11.8 -> 14.2 on the 20-minute checkpoint of 2026-12-20 from up to 1200 to up to 3600 more (README, "The fitter's
@@ -24,7 +24,7 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 2500
+  max_steps: 4000
   max_time: "00:00:20:00"
   val_check_interval: 500
   check_val_every_n_epoch: null
@@ -69,7 +69,7 @@ data:
   image_height: 240
   train_source: synthetic
   val_source: synthetic
-  train_samples: 10000
+  train_samples: 16000
   val_samples: 16
   objects_per_image: [6, 10]
   object_size: [0.2, 0.5]
