@@ -52,7 +52,8 @@ class EposDataModule(L.LightningDataModule):
             at image_width x image_height, ``crops_per_image`` per scene (see ``SyntheticScenes``); validation and
             prediction see whole frames. A side longer than the frame's is the frame's; None: whole frames.
         views_per_scene: 2 trains on each synthetic scene twice, as rendered and with the camera rolled by 180
-            degrees (exact, almost free; see ``SyntheticScenes``), so a rendered scene serves two training images.
+            degrees (exact, almost free; see ``SyntheticScenes``), so a rendered scene serves two training images
+            (for where rendering limits the training; on 2 CPU cores it did not pay at 20 minutes: README).
         augment: photometric augmentation of training batches (kornia), with its strengths below.
         use_masks_visib: intersect BOP GT maps with mask_visib (when the split has it).
         fragment_cache_dir: where fragments are cached (default: the ``fragments/`` folder of a prepared objects
