@@ -19,7 +19,7 @@
 # against 9.4, object IoU 73 against 43 %). n = 64 fragments, the paper's: in the fragment ablation of b529e16 (20
 # minutes each, decayed by time) n = 64 gave AR 30.2 against 18.6 for n = 16 (both over four fitter seeds), 13.3
 # against 10.0 % correct correspondences; the fresh-clone demo with n = 64 (2ec11ca) AR 25.1 against 17.9 with n = 16
-# (b529e16).
+# (b529e16); the ablation at output stride 32 (afff0cd) 36.2 against 24.6.
 seed_everything: 0
 trainer:
   accelerator: cpu
