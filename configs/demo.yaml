@@ -1,25 +1,25 @@
 # The embedded default: the seven procedural objects, synthetic scenes rendered on the fly, DeepLabv3+ (separable ASPP
-# and decoder) on an ImageNet-pretrained EfficientNet-Lite0 (the weights come with the `pretrained` extra), CPU.
-# Output stride 32: the encoder's last stages undilated, as ImageNet trained them (the decoder still brings in the
-# stride-4 features, so the maps stay at stride 4); a step costs 0.74x the one at 16, and at 20 minutes three pairs of
-# trainings gave AR 28.8 against 26.1, 18.4 against 14.7 and 21.5 against 14.1 over four fitter seeds each (README,
-# 2026-12-24). Per image it learns less (the learning curves: 36.9 against 43.4 at 8,000 images), so it suits this
-# 20-minute budget, not longer training (--model.output_stride 16). `make demo` trains it for 20 minutes on 2 cores:
-# max_time is the budget, and the learning rate decays to 0 at it (model.decay_by_time), so a slow machine trains
-# fewer steps of the same schedule and a fast one uses all its time; max_steps (4000) is only a cap, well above the
-# fastest 20 minutes measured (2105 steps, 7.07 images/s, 2026-12-24), so that a faster machine trains all 20 minutes
-# too. One epoch is the whole run (train_samples = max_steps * batch_size). The fitter draws the paper's 400 hypotheses per instance
-# and, where the best pose so far explains few correspondences, up to 3600 more (fit_poses' adaptive
-# extra_iterations): at this stage of training few correspondences are correct, and scripts/fitter_study.py measured
-# AR 11.8 -> 14.2 on the 20-minute checkpoint of 2026-12-20 from up to 1200 to up to 3600 more (README, "The fitter's
-# side"). The scenes follow from the objects and the camera: each object is placed where its diameter spans 20-50 % of
-# the image height (data.object_size; the test set: 20-40 %), not at fixed distances. Each training scene holds 6-10
-# objects (repeated where the set has fewer): a quarter of its pixels are foreground instead of 15 % with 3-6, and
-# only those pixels teach fragments and coordinates (scripts/efficiency_study.py at 20 minutes, 2026-12-21: AR 13.8
-# against 9.4, object IoU 73 against 43 %). n = 64 fragments, the paper's: in the fragment ablation of b529e16 (20
-# minutes each, decayed by time) n = 64 gave AR 30.2 against 18.6 for n = 16 (both over four fitter seeds), 13.3
-# against 10.0 % correct correspondences; the fresh-clone demo with n = 64 (2ec11ca) AR 25.1 against 17.9 with n = 16
-# (b529e16); the ablation at output stride 32 (afff0cd) 36.2 against 24.6.
+# and decoder) on an ImageNet-pretrained EfficientNet-Lite0 (the weights come with the `pretrained` extra), CPU. Output
+# stride 32: the encoder's last stages undilated, as ImageNet trained them (the decoder still brings in the stride-4
+# features, so the maps stay at stride 4); a step costs 0.74x the one at 16, and at 20 minutes three pairs of trainings
+# gave AR 28.8 against 26.1, 18.4 against 14.7 and 21.5 against 14.1 over four fitter seeds each (README, 2026-12-24).
+# Per image it learns less (the learning curves: 36.9 against 43.4 at 8,000 images), so it suits this 20-minute budget,
+# not longer training (--model.output_stride 16). `make demo` trains it for 20 minutes on 2 cores: max_time is the
+# budget, and the learning rate decays to 0 at it (model.decay_by_time), so a slow machine trains fewer steps of the
+# same schedule and a fast one uses all its time; max_steps (4000) is only a cap, well above the fastest 20 minutes
+# measured (2105 steps, 7.07 images/s, 2026-12-24), so that a faster machine trains all 20 minutes too. One epoch is the
+# whole run (train_samples = max_steps * batch_size). The fitter draws the paper's 400 hypotheses per instance and,
+# where the best pose so far explains few correspondences, up to 3600 more (fit_poses' adaptive extra_iterations): at
+# this stage of training few correspondences are correct, and scripts/fitter_study.py measured AR 11.8 -> 14.2 on the
+# 20-minute checkpoint of 2026-12-20 from up to 1200 to up to 3600 more (README, "The fitter's side"). The scenes follow
+# from the objects and the camera: each object is placed where its diameter spans 20-50 % of the image height
+# (data.object_size; the test set: 20-40 %), not at fixed distances. Each training scene holds 6-10 objects (repeated
+# where the set has fewer): a quarter of its pixels are foreground instead of 15 % with 3-6, and only those pixels teach
+# fragments and coordinates (scripts/efficiency_study.py at 20 minutes, 2026-12-21: AR 13.8 against 9.4, object IoU 73
+# against 43 %). n = 64 fragments, the paper's: in the fragment ablation of b529e16 (20 minutes each, decayed by time) n
+# = 64 gave AR 30.2 against 18.6 for n = 16 (both over four fitter seeds), 13.3 against 10.0 % correct correspondences;
+# the fresh-clone demo with n = 64 (2ec11ca) AR 25.1 against 17.9 with n = 16 (b529e16); the ablation at output stride
+# 32 (afff0cd) 36.2 against 24.6.
 seed_everything: 0
 trainer:
   accelerator: cpu
