@@ -180,10 +180,10 @@ def test_meshes_stay_uploaded_across_frames_that_lack_them(monkeypatch):
               [Instance(2, _random_rotation(np.random.default_rng(1)), np.array([10.0, 0.0, 480.0])),
                Instance(0, np.eye(3), np.array([-40.0, -20.0, 520.0]))]]
     primitive = import_pyrender().primitive.Primitive
-    uploads, deletes = [], []
+    uploads, deletes = [], []  # the primitives themselves: held here, no id can be reused by a later one
     add, delete = primitive._add_to_context, primitive.delete
-    monkeypatch.setattr(primitive, "_add_to_context", lambda self: uploads.append(id(self)) or add(self))
-    monkeypatch.setattr(primitive, "delete", lambda self: deletes.append(id(self)) or delete(self))
+    monkeypatch.setattr(primitive, "_add_to_context", lambda self: uploads.append(self) or add(self))
+    monkeypatch.setattr(primitive, "delete", lambda self: deletes.append(self) or delete(self))
     renderer = Renderer(meshes)
     for _ in range(2):
         for scene in scenes:
@@ -192,7 +192,7 @@ def test_meshes_stay_uploaded_across_frames_that_lack_them(monkeypatch):
             assert np.array_equal(out.instance, expected.instance) and np.array_equal(out.rgb, expected.rgb)
             assert np.array_equal(out.depth_mm, expected.depth_mm)
     kept = {id(p) for m in renderer._contexts[(W, H)].meshes for p in m.primitives}
-    assert sorted(u for u in uploads if u in kept) == sorted(kept)  # each uploaded once, in six frames
-    assert not kept & set(deletes)
+    assert sorted(id(u) for u in uploads if id(u) in kept) == sorted(kept)  # each uploaded once, in six frames
+    assert not kept & {id(d) for d in deletes}
     renderer.delete()
-    assert kept <= set(deletes)  # freed with the renderer
+    assert kept <= {id(d) for d in deletes}  # freed with the renderer
