@@ -1,9 +1,11 @@
 """``epos doctor``: a self-check of the set-up, the most common failure of 6D-pose code being the renderer.
 
-It prints the Python, torch and CUDA versions, the OpenGL platform chosen and why, renders a test scene and times
-it, names the GL renderer (so a software rasteriser behind EGL is not mistaken for the GPU), checks the
-pixel-centre convention on this machine (a rendered silhouette against the kornia projection of the same mesh), and
-ends with a one-line verdict. When rendering cannot work it exits non-zero with the fix.
+It prints the Python, torch and CUDA versions, the CPU's vector instructions and whether it has native bfloat16
+(without, ``trainer.precision: bf16-mixed`` trains many times slower on the CPU), the OpenGL platform chosen and
+why, renders a test scene and times it, names the GL renderer (so a software rasteriser behind EGL is not mistaken
+for the GPU), checks the pixel-centre convention on this machine (a rendered silhouette against the kornia
+projection of the same mesh), and ends with a one-line verdict. When rendering cannot work it exits non-zero with
+the fix.
 """
 
 from __future__ import annotations
@@ -29,10 +31,13 @@ def run_doctor() -> int:
     import trimesh
 
     from epos_lightning.render.gl import choose_gl_platform
+    from epos_lightning.utils import cpu_capability, cpu_has_native_bf16
 
     print(f"python   {platform.python_version()} ({sys.executable})")
     cuda = f"available: {torch.cuda.get_device_name()}" if torch.cuda.is_available() else "not available"
     print(f"torch    {torch.__version__}; CUDA {cuda}")
+    bf16 = "native" if cpu_has_native_bf16() else "emulated (keep trainer.precision 32-true for training on the CPU)"
+    print(f"cpu      {cpu_capability()}, {torch.get_num_threads()} torch threads; bfloat16 {bf16}")
     gl_platform, why = choose_gl_platform()
     print(f"OpenGL   {gl_platform} ({why})")
     try:

@@ -85,6 +85,23 @@ def full_precision() -> Iterator[None]:
         yield
 
 
+def cpu_capability() -> str:
+    """The vector instruction set torch's CPU kernels use here (e.g. ``AVX2``, ``AVX512``)."""
+    try:
+        return str(torch.backends.cpu.get_cpu_capability())
+    except (AttributeError, RuntimeError):
+        return "unknown CPU capability"
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX, as oneDNN reports); without it torch emulates
+    the bfloat16 convolutions, many times slower than float32 (README, the bf16 study)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch built without oneDNN
+        return False
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -34,6 +34,7 @@ def test_doctor_passes_here():
     assert res.returncode == 0, res.stdout + res.stderr
     assert "verdict  OK" in res.stdout and "torch" in res.stdout and "OpenGL   osmesa" in res.stdout
     assert "\nGL       " in res.stdout  # the GL renderer is named
+    assert "\ncpu      " in res.stdout and "bfloat16 " in res.stdout
 
 
 def test_doctor_fails_with_the_fix():

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from epos_lightning.utils import atomic_dir, write_text_atomic
+from epos_lightning.utils import atomic_dir, cpu_capability, cpu_has_native_bf16, write_text_atomic
 
 
 def _mode(path) -> int:
@@ -38,3 +38,12 @@ def test_atomic_dir_keeps_the_old_folder_on_failure_and_refuses_foreign_ones(tmp
     with pytest.raises(FileExistsError, match="not an empty folder"):
         with atomic_dir(out):
             pass
+
+
+@pytest.mark.skipif(not os.path.isfile("/proc/cpuinfo"), reason="needs Linux's /proc/cpuinfo")
+def test_native_bf16_agrees_with_the_cpu_flags():
+    """oneDNN's report against the kernel's: native bfloat16 is the AVX512-BF16 or the AMX-BF16 flag."""
+    with open("/proc/cpuinfo") as f:
+        flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    assert cpu_has_native_bf16() == bool({"avx512_bf16", "amx_bf16"} & set(flags))
+    assert cpu_capability() != "unknown CPU capability"

@@ -129,19 +129,44 @@ def test_fast_dev_run_with_normalised_coordinate_error():
     assert "val/coord_err_mm" not in trainer.callback_metrics
 
 
-def test_bf16_mixed_precision_trains_and_validates():
-    """``trainer.precision: bf16-mixed`` (on CPU here; the same autocast path as on a GPU) trains and validates."""
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_mixed_precision_trains_and_validates(monkeypatch, native):
+    """``trainer.precision: bf16-mixed`` (on CPU here; the same autocast path as on a GPU) trains and validates, and
+    warns that it is emulated exactly when the CPU has no native bfloat16 (stood in for either way)."""
     from lightning.pytorch import Trainer
 
+    import epos_lightning.lit.module as module
+
+    monkeypatch.setattr(module, "cpu_has_native_bf16", lambda: native)
     torch.manual_seed(0)
     model = _module(fragment_sizes=torch.full((M, N), 12.0))
     trainer = Trainer(fast_dev_run=2, accelerator="cpu", precision="bf16-mixed", enable_progress_bar=False,
                       enable_model_summary=False)
     data = DataLoader(RandomEposData(4), batch_size=2)
-    trainer.fit(model, train_dataloaders=data, val_dataloaders=data)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer.fit(model, train_dataloaders=data, val_dataloaders=data)
+    emulated = [w for w in caught if "without native bfloat16" in str(w.message)]
+    assert len(emulated) == (0 if native else 1)
+    if not native:
+        assert "trainer.precision: bf16-mixed" in str(emulated[0].message) and "32-true" in str(emulated[0].message)
     assert next(model.net.parameters()).dtype == torch.float32  # the weights stay float32, only compute is 16 bits
     for name in ("val/loss", "val/obj_iou", "val/coord_err_mm"):
         assert torch.isfinite(trainer.callback_metrics[name]), name
+
+
+def test_float32_training_never_warns_of_bfloat16(monkeypatch):
+    from lightning.pytorch import Trainer
+
+    import epos_lightning.lit.module as module
+
+    monkeypatch.setattr(module, "cpu_has_native_bf16", lambda: False)
+    trainer = Trainer(fast_dev_run=1, accelerator="cpu", enable_progress_bar=False, enable_model_summary=False)
+    data = DataLoader(RandomEposData(2), batch_size=2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer.fit(_module(), train_dataloaders=data, val_dataloaders=data)
+    assert not [w for w in caught if "bfloat16" in str(w.message)]
 
 
 def test_weight_decay_groups_and_poly_schedule():
