@@ -43,6 +43,7 @@ VARIANTS: dict[str, list[str]] = {
     "windows, batch 8, frozen batch norm": [*WINDOWS, "--data.batch_size", "8", "--model.freeze_bn", "true"],
     "windows, batch 8, warm-up 100": [*WINDOWS, "--data.batch_size", "8", "--model.warmup_steps", "100"],
     "windows, batch 8, 1 worker": [*WINDOWS, "--data.batch_size", "8", "--data.num_workers", "1"],
+    "lr 2e-3": ["--model.optimizer.lr", "0.002"],
     "lr 3e-3": ["--model.optimizer.lr", "0.003"],
     "batch 8": ["--data.batch_size", "8"],
     "batch 2": ["--data.batch_size", "2"],
