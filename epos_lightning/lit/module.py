@@ -8,11 +8,13 @@ writes image panels to TensorBoard every N steps. Pose-level validation is
 :class:`~epos_lightning.lit.pose_validation.PoseValidation`, which the module owns; inference outside training
 goes through ``inference.PoseEstimator.for_module``. The optimiser is any torch optimiser, given as LightningCLI's
 ``model.optimizer: {class_path: torch.optim.SGD, init_args: {lr: 1e-4, momentum: 0.9}}`` (in Python a callable of
-the parameter groups), with weight decay on convolution weights only; the learning rate follows an optional linear
+the parameter groups), with weight decay on convolution weights only and optionally a learning rate of its own for
+the layers outside the backbone (``head_lr_scale``); the learning rate follows an optional linear
 warm-up and a polynomial decay to 0 at the end of the run: at ``max_steps``, or, with ``decay_by_time``, at the
 trainer's ``max_time`` when that comes first (a time-capped run then ends annealed whatever the machine's speed),
 unless ``model.lr_scheduler`` names another torch scheduler. Written by hand: the parameter grouping for weight
-decay, the schedule's factor, the batch checks, and the glue; the optimisers and schedulers are torch's.
+decay and the head's rate, the schedule's factor, the batch checks, and the glue; the optimisers and schedulers are
+torch's.
 
 Batch contract (a dict): ``image`` (B,3,H,W) float in [0,1]; ``K`` (B,3,3); ``obj_label``, ``frag_label`` (B,h,w)
 int64 at h = H/4, w = W/4; ``frag_coords`` (B,h,w,3); ``gt_obj`` (B,I), ``gt_R`` (B,I,3,3), ``gt_t`` (B,I,3),
@@ -112,6 +114,8 @@ class EposModule(LightningModule):
         lr_scheduler: optional torch scheduler, a callable of the optimiser, stepped every training step instead
             of the poly decay (``warmup_steps``, ``poly_power``, ``decay_by_time`` then do nothing).
         weight_decay: applied to convolution weights only (not biases, batch norm, depthwise convolutions).
+        head_lr_scale: learning rate of the layers outside the backbone (ASPP, decoder, heads: those an ImageNet
+            backbone's weights do not cover) relative to the optimiser's, which the backbone keeps (1: one rate).
         poly_power: power of the polynomial decay to 0 over ``max_steps``.
         max_steps: length of the decay; ``None`` takes the trainer's estimated number of steps.
         warmup_steps: linear warm-up of the learning rate over the first steps (0: none).
@@ -157,6 +161,7 @@ class EposModule(LightningModule):
         optimizer: OptimizerCallable = torch.optim.Adam,
         lr_scheduler: LRSchedulerCallable | None = None,
         weight_decay: float = 4e-5,
+        head_lr_scale: float = 1.0,
         poly_power: float = 0.9,
         max_steps: int | None = None,
         warmup_steps: int = 0,
@@ -183,6 +188,8 @@ class EposModule(LightningModule):
             raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps!r}")
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps: expected a non-negative integer, got {warmup_steps!r}")
+        if not (isinstance(head_lr_scale, (int, float)) and math.isfinite(head_lr_scale) and head_lr_scale > 0):
+            raise ValueError(f"head_lr_scale: expected a positive number, got {head_lr_scale!r}")
         self.fit_settings = FitOptions.coerce(fit)
         self.save_hyperparameters(ignore=["fragment_sizes", "fragment_centers"])
         # The checkpoint keeps {class_path, init_args} (what LightningCLI records already), never pickled code.
@@ -370,23 +377,27 @@ class EposModule(LightningModule):
 
     # -- optimisation ----------------------------------------------------------------------------------------
     def parameter_groups(self) -> list[dict[str, Any]]:
-        """Trainable parameters split into conv weights (with weight decay) and the rest (without)."""
-        decay, no_decay = [], []
+        """Trainable parameters split into conv weights (with weight decay) and the rest (without); with
+        ``head_lr_scale`` other than 1, each split again into the backbone's and the rest (``lr_scale`` key)."""
+        in_backbone = {id(p) for p in self.net.backbone.parameters()}
+        scale = float(self.hparams.head_lr_scale)
+        groups: dict[tuple[bool, float], list[nn.Parameter]] = {}
         for module in self.net.modules():
             for name, p in module.named_parameters(recurse=False):
                 if not p.requires_grad:
                     continue
                 depthwise = isinstance(module, nn.Conv2d) and module.groups > 1 and module.groups == module.in_channels
-                if isinstance(module, nn.Conv2d) and name == "weight" and not depthwise:
-                    decay.append(p)
-                else:
-                    no_decay.append(p)
-        return [{"params": decay, "weight_decay": self.hparams.weight_decay},
-                {"params": no_decay, "weight_decay": 0.0}]
+                decay = isinstance(module, nn.Conv2d) and name == "weight" and not depthwise
+                groups.setdefault((decay, 1.0 if id(p) in in_backbone else scale), []).append(p)
+        keys = sorted(groups, key=lambda k: (k[1] != 1.0, not k[0]))  # backbone (or all) first, decayed first
+        return [{"params": groups[k], "weight_decay": self.hparams.weight_decay if k[0] else 0.0,
+                 **({"lr_scale": k[1]} if scale != 1.0 else {})} for k in keys]
 
     def configure_optimizers(self) -> dict[str, Any]:
         hp = self.hparams
         opt = self.optimizer_factory(self.parameter_groups())
+        for group in opt.param_groups:  # before any scheduler reads the groups' initial rates
+            group["lr"] *= group.get("lr_scale", 1.0)
         if self.scheduler_factory is not None:
             sched = self.scheduler_factory(opt)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}

@@ -194,6 +194,34 @@ def test_weight_decay_groups_and_poly_schedule():
     assert isinstance(_module(max_steps=5).configure_optimizers()["optimizer"], torch.optim.Adam)  # the default
 
 
+def test_head_lr_scale_gives_the_layers_outside_the_backbone_their_own_rate():
+    """The backbone keeps the optimiser's rate, ASPP, decoder and heads get ``head_lr_scale`` times it, both follow
+    the same poly decay, weight decay stays on conv weights only, and every trainable parameter is in one group."""
+    model = _module(weight_decay=4e-5, max_steps=10, head_lr_scale=3.0, optimizer=partial(torch.optim.SGD, lr=1e-4))
+    cfg = model.configure_optimizers()
+    opt, sched = cfg["optimizer"], cfg["lr_scheduler"]["scheduler"]
+    net = model.net
+    backbone = {id(p) for p in net.backbone.parameters()}
+    lr_of = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}
+    decay_of = {id(p): g["weight_decay"] for g in opt.param_groups for p in g["params"]}
+    trainable = [p for p in net.parameters() if p.requires_grad]
+    assert sum(len(g["params"]) for g in opt.param_groups) == len(trainable) == len(lr_of)
+    for p in trainable:
+        assert lr_of[id(p)] == pytest.approx(1e-4 if id(p) in backbone else 3e-4), p.shape
+    assert lr_of[id(net.coord_head.weight)] == pytest.approx(3e-4) and decay_of[id(net.coord_head.weight)] == 4e-5
+    assert decay_of[id(net.decoder[0][1].weight)] == 0.0
+    assert lr_of[id(net.aspp.project[0].weight)] == pytest.approx(3e-4)
+    for _ in range(5):
+        opt.step()
+        sched.step()
+    factor = (1 - 5 / 10) ** 0.9
+    assert {round(g["lr"] / factor, 12) for g in opt.param_groups} == {1e-4, 3e-4}
+    assert len(_module(max_steps=5).configure_optimizers()["optimizer"].param_groups) == 2  # scale 1: one rate
+    for bad in (0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="head_lr_scale"):
+            _module(head_lr_scale=bad)
+
+
 def test_another_scheduler_replaces_the_poly_decay():
     model = _module(max_steps=10, warmup_steps=3, optimizer=partial(torch.optim.AdamW, lr=1e-2, weight_decay=0.5),
                     lr_scheduler=partial(torch.optim.lr_scheduler.StepLR, step_size=2, gamma=0.5))
