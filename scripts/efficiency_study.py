@@ -54,6 +54,8 @@ VARIANTS: dict[str, list[str]] = {
                                   "--model.optimizer.momentum", "0.9"],
     "lambda2 30": ["--model.lambda2", "30"],
     "lambda1 3": ["--model.lambda1", "3"],
+    "n = 128 fragments": ["--data.num_fragments", "128"],
+    "n = 256 fragments": ["--data.num_fragments", "256"],
     "fewer objects, 3-6 per scene (the demo before 2026-12-21)": ["--data.objects_per_image", "[3, 6]"],
     "more objects, 10-14 per scene": ["--data.objects_per_image", "[10, 14]"],
     "objects closer, 30-60 % of the image height": ["--data.object_size", "[0.3, 0.6]"],
