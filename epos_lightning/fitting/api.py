@@ -29,6 +29,10 @@ set-up in their published code, arranged for batches:
 The per-instance ``score`` is the quality q of the final pose over all pixels of the problem, so it ranks a
 well-supported instance above a poorly supported one.
 
+Every problem draws its samples from its own random stream (:mod:`.streams`, keyed by its 2D points and the
+seed), and its chunks end at iteration counts of its own, so a problem's result does not depend on which problems
+share its batch (up to floating-point rounding): validating with another batch size gives the same poses.
+
 On CPU the scoring of many hypotheses against many correspondences runs in cache-sized blocks of problems
 (:mod:`.kernels`), and everything runs under ``torch.inference_mode`` (the result holds ordinary tensors) with
 mixed-precision autocast off. Every setting and its default is a field of :class:`~epos_lightning.fitting.FitOptions`.
@@ -46,6 +50,7 @@ from epos_lightning.fitting.kernels import Problems, count_inlier_pixels, inlier
 from epos_lightning.fitting.options import FitOptions
 from epos_lightning.fitting.quality import compact_pixel_ids, pose_quality
 from epos_lightning.fitting.sampling import subset_problems
+from epos_lightning.fitting.streams import SUBSET_COUNTERS, problem_keys, uniforms
 from epos_lightning.utils import check_shape, full_precision
 
 
@@ -174,16 +179,18 @@ def fit_poses(
     pix = pixel_ids.to(device=device, dtype=torch.long)
     pixels = compact_pixel_ids(pix, ok)
 
-    gen = torch.Generator(device="cpu").manual_seed(int(opts.seed))
     Kinv = torch.linalg.inv(Ks)
     rays = torch.cat([u, torch.ones_like(u[..., :1])], -1) @ Kinv.transpose(-1, -2)
     bearings = rays / rays.norm(dim=-1, keepdim=True)
 
+    # Each problem draws from its own stream (keyed by its points and the seed): its result does not depend on
+    # the batch it is fitted in. The subset keys stay in float64, where ties between them are out of reach.
+    keys = problem_keys(u, ok, opts.seed)
     M = min(opts.presample_size, N)
-    subset_keys = torch.rand(B, N, generator=gen).to(device) + (~ok).to(dtype) * 2
-    subset = subset_keys.topk(M, dim=1, largest=False).indices
+    rkey = uniforms(keys, SUBSET_COUNTERS + torch.arange(N, device=device).unsqueeze(0))
+    subset = torch.where(ok, rkey, rkey + 2.0).topk(M, dim=1, largest=False).indices
     probs = Problems(u=u, X=X, bearings=bearings, K=Ks, order=torch.empty(0), pixels=pixels, subset=subset,
-                     rkey=subset_keys % 1.0)
+                     rkey=rkey, key=keys)
 
     active_valid = ok.clone()
     stopped = torch.zeros(B, dtype=torch.bool, device=device)  # no acceptable instance left to find
@@ -193,7 +200,7 @@ def fit_poses(
             break
         idx = todo.nonzero().squeeze(1)
         sub = subset_problems(probs, idx, conf if opts.sampler == "confidence_ordered" else None, active_valid)
-        state = search_instance(sub, active_valid[idx], opts, gen, instances_left=max_inst[idx] - k)
+        state = search_instance(sub, active_valid[idx], opts, instances_left=max_inst[idx] - k)
         e2 = squared_errors(state.R.unsqueeze(1), state.t.unsqueeze(1), sub.u, sub.X, sub.K)
         w = inlier_weights(e2, sub.pixels, active_valid[idx], tau)[:, 0]
         npx = count_inlier_pixels(w.unsqueeze(1), sub.pixels)[:, 0]

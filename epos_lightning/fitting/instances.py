@@ -14,6 +14,7 @@ import torch
 
 from epos_lightning.fitting.kernels import (
     Problems,
+    first_largest,
     gather_rows,
     in_blocks,
     index_problems,
@@ -33,7 +34,7 @@ class SearchState(NamedTuple):
     iterations: torch.Tensor
 
 
-def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: torch.Generator,
+def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions,
                     instances_left: torch.Tensor | None = None) -> SearchState:
     """The best pose of one instance per problem, refined (see :func:`~epos_lightning.fitting.fit_poses`).
 
@@ -55,31 +56,35 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: tor
         k = instances_left.to(device=device, dtype=dtype).clamp_min(1)
     tau_q = opts.tau_q / k
     graph_w = opts.spatial_coherence_weight if opts.local_optimization == "graph" else None
-    start = 0
     chunk = opts.chunk_iterations
     adaptive = opts.confidence is not None or opts.extra_iterations > 0
+    end = opts.max_iterations + opts.extra_iterations
     need_extra = torch.full((B,), math.inf, dtype=dtype, device=device)  # RANSAC's count of each problem
-    while start < opts.max_iterations + opts.extra_iterations and running.any():
+    while running.any():
         # Chunks double in size: easy problems stop after the first, hard ones pay few batched steps. The extra
-        # iterations of the adaptive budget start after exactly max_iterations, in chunks that end where the
-        # running problem nearest to its count reaches it (at least chunk_iterations).
-        if start < opts.max_iterations:
-            n = min(chunk, opts.max_iterations - start)
-        else:
-            short = math.ceil(float(need_extra[running].min())) - start
-            n = min(chunk, max(short, opts.chunk_iterations), opts.max_iterations + opts.extra_iterations - start)
-        chunk *= 2
-        # Random numbers are drawn for every problem, running or not, so a problem's samples do not depend on
-        # which other problems stopped early.
-        tri_all = sample_triplets(p, valid, start, n, opts, gen)
+        # iterations of the adaptive budget start after exactly max_iterations, each problem's chunk ending where
+        # it reaches its own count (at least chunk_iterations, at most the doubled chunk): its draws and stops do
+        # not depend on the other problems of the batch. (All running problems share the same count of
+        # iterations until max_iterations.)
         ridx = running.nonzero().squeeze(1)
+        pos = iters[ridx]
+        if int(pos[0]) < opts.max_iterations:
+            n_r = torch.full_like(pos, min(chunk, opts.max_iterations - int(pos[0])))
+        else:
+            short = need_extra[ridx].clamp(max=end).ceil().long() - pos
+            n_r = torch.minimum(short.clamp(min=opts.chunk_iterations, max=chunk), end - pos)
+        n = int(n_r.max())
+        chunk *= 2
         everyone = bool(running.all())
         sp = p if everyone else index_problems(p, ridx)
         sv = valid if everyone else valid[ridx]
-        R, t, ok = hypotheses(sp, sv, tri_all if everyone else tri_all[ridx], opts.tau_t_px2, opts.p3p_torch_dtype)
-        # Drop the invalid slots (degenerate samples, missing P3P roots) before scoring.
+        live = torch.arange(n, device=device) < n_r.unsqueeze(1)
+        R, t, ok = hypotheses(sp, sv, sample_triplets(sp, sv, pos, n, opts), opts.tau_t_px2, opts.p3p_torch_dtype,
+                              live)
+        # Drop the invalid slots (degenerate samples, missing P3P roots) before scoring. The hypotheses kept, and
+        # the candidates below, stay in the order drawn, so that ties go the same way in any batch.
         nh = max(int(ok.sum(1).max().item()), 1)
-        keep = ok.to(dtype).topk(nh, dim=1, sorted=False).indices
+        keep = first_largest(ok.to(torch.uint8), nh)
         R, t, ok = gather_rows(R, keep), gather_rows(t, keep), torch.gather(ok, 1, keep)
         # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
         # Errors in units of tau (pixels and K's first two rows scaled once), so that the support is 1 - e2.
@@ -92,7 +97,7 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: tor
                         R.shape[0], R.shape[1] * Xs.shape[1], device)
         pre = torch.where(ok, pre, torch.full_like(pre, -1.0))
         c = min(opts.candidates_per_chunk, pre.shape[1])
-        top = pre.topk(c, dim=1).indices
+        top = first_largest(pre, c)
         Rc = gather_rows(R, top)
         tc = gather_rows(t, top)
         okc = torch.gather(ok, 1, top)
@@ -119,18 +124,16 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions, gen: tor
                                 max_points=opts.lo_max_points, rtol=opts.refine_rtol)
             Rr[li], tr[li], qr[li] = Rl, tl, ql
         R_best[ridx], t_best[ridx], q_best[ridx] = Rr, tr, qr
-        iters[ridx] += n
-        start += n
+        iters[ridx] += n_r
         done = q_best >= tau_q
         # RANSAC's iteration count for a sample of three: log(1 - confidence) / log(1 - w^3), here with the
         # probability k w^3 that a sample is all-inlier for one of the k instances left.
         log_miss = torch.log((1 - k * w_best.clamp(0, 1) ** 3).clamp(1e-12, 1 - 1e-12))
         if opts.confidence is not None:
-            done |= start >= math.log(1 - opts.confidence) / log_miss
+            done |= iters >= math.log(1 - opts.confidence) / log_miss
         need_extra = math.log(1 - opts.extra_confidence) / log_miss
-        if start >= opts.max_iterations:
-            done |= start >= need_extra
-        running = running & (~done | (start < opts.min_iterations))
+        done |= (iters >= opts.max_iterations) & (iters >= need_extra)
+        running = running & (~done | (iters < opts.min_iterations)) & (iters < end)
 
     # Final EPnP + LM refinement of the best hypothesis on its inliers.
     has = q_best > 0

@@ -23,7 +23,8 @@ class Problems(NamedTuple):
     order: torch.Tensor  # (B, N) correspondence indices by decreasing confidence, valid first
     pixels: PixelIndex
     subset: torch.Tensor  # (B, M) correspondence indices for the pre-scoring
-    rkey: torch.Tensor  # (B, N) fixed random keys in [0, 1) that pick LM subsets deterministically
+    rkey: torch.Tensor  # (B, N) float64 fixed random keys in [0, 1) that pick LM subsets deterministically
+    key: torch.Tensor | None = None  # (B,) int64 the problem's random stream (``streams``)
 
 
 def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -87,6 +88,20 @@ def in_blocks(fn, n: int, per_row: int, device: torch.device) -> torch.Tensor:
     if step >= n:
         return fn(slice(None))
     return torch.cat([fn(slice(i, i + step)) for i in range(0, n, step)])
+
+
+def first_largest(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the k largest entries of each row of x, ties going to the lower index, in index order: the same
+    choice whatever else the batch holds (a plain topk breaks ties as its kernel happens to), at the cost of one
+    topk and a cumulative sum (a stable sort of the rows costs many times more).
+
+    Shape: x (B, n), 1 <= k <= n -> (B, k) int64
+    """
+    kth = x.topk(k, dim=1).values[:, -1:]
+    above = x > kth
+    tied = x == kth
+    take = above | (tied & (tied.cumsum(1) <= k - above.sum(1, keepdim=True)))
+    return take.nonzero()[:, 1].view(x.shape[0], k)
 
 
 def pixels_of(p: Problems, rows) -> PixelIndex:

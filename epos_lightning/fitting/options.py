@@ -51,7 +51,7 @@ class FitOptions:
             benchmark, for the peers neither.
         ordered_start_fraction, ordered_growth_fraction: see ``sampler``.
         chunk_iterations: iterations of the first batched step; each next step doubles (early stops and LO are
-            checked between steps).
+            checked between steps); in the adaptive phase a problem's step ends at its own count.
         presample_size: correspondences of the pre-scoring subset.
         candidates_per_chunk: hypotheses per problem and chunk that get the full quality.
         local_optimization: ``"none"``, ``"lsq"`` (LM on the inliers) or ``"graph"`` (LM on spatially coherent
@@ -73,7 +73,8 @@ class FitOptions:
         reassign_rounds: re-assignment + LM (3 iterations) rounds.
         p3p_dtype: precision of the P3P algebra, ``"float32"`` or ``"float64"`` (None: that of the inputs; see
             :func:`~epos_lightning.geometry.p3p.solve_p3p`).
-        seed: seed of the sampler; results are deterministic for a seed.
+        seed: seed of the sampler; results are deterministic for a seed, and a problem's do not depend on the other
+            problems of its batch.
     """
 
     tau_r_px: float = 4.0

@@ -12,6 +12,7 @@ import torch
 from epos_lightning.fitting.kernels import Problems, gather_rows, index_problems, pixels_of
 from epos_lightning.fitting.options import FitOptions
 from epos_lightning.fitting.quality import pixel_max
+from epos_lightning.fitting.streams import uniforms
 from epos_lightning.geometry.p3p import _cross, solve_p3p
 
 
@@ -34,31 +35,35 @@ def subset_problems(p: Problems, idx: torch.Tensor, conf: torch.Tensor | None, v
     return sub._replace(order=order, pixels=pixels)
 
 
-def sample_triplets(p: Problems, valid: torch.Tensor, start_iter: int, n: int, opts: FitOptions,
-                    gen: torch.Generator) -> torch.Tensor:
-    """(B, n, 3) correspondence indices of iterations ``start_iter`` ... ``start_iter + n - 1``: uniform over the
+def sample_triplets(p: Problems, valid: torch.Tensor, start_iter: torch.Tensor, n: int, opts: FitOptions
+                    ) -> torch.Tensor:
+    """(B, n, 3) correspondence indices of each problem's iterations ``start_iter[b]`` ... ``start_iter[b] + n - 1``
+    (``start_iter`` (B,) int64): uniform over the
     valid correspondences, or (``sampler="confidence_ordered"``) uniform over the top fraction of the confidence
     order, the fraction growing linearly from ``ordered_start_fraction`` to 1 over ``ordered_growth_fraction``
-    of ``max_iterations`` (never fewer than 8 correspondences)."""
+    of ``max_iterations`` (never fewer than 8 correspondences). The draws are those of each problem's stream
+    ``p.key`` at the iterations' counters."""
     B = valid.shape[0]
+    device = valid.device
     nvalid = valid.sum(1).to(torch.float64)  # (B,)
-    it = torch.arange(start_iter, start_iter + n, dtype=torch.float64)
+    it = start_iter.to(device).unsqueeze(1) + torch.arange(n, device=device)  # (B, n)
     if opts.sampler == "confidence_ordered":
         f0 = opts.ordered_start_fraction
-        frac = (f0 + (1 - f0) * it / max(opts.ordered_growth_fraction * opts.max_iterations, 1.0)).clamp(max=1.0)
-        pool = torch.maximum(nvalid.cpu().unsqueeze(1) * frac.unsqueeze(0),
-                             torch.minimum(nvalid.cpu(), torch.tensor(8.0)).unsqueeze(1))
+        frac = (f0 + (1 - f0) * it.double() / max(opts.ordered_growth_fraction * opts.max_iterations, 1.0)
+                ).clamp(max=1.0)
+        pool = torch.maximum(nvalid.unsqueeze(1) * frac, nvalid.clamp(max=8.0).unsqueeze(1))
     else:
-        pool = nvalid.cpu().unsqueeze(1).expand(B, n)
-    r = torch.rand(B, n, 3, generator=gen, dtype=torch.float64)
+        pool = nvalid.unsqueeze(1).expand(B, n)
+    r = uniforms(p.key, 3 * it.unsqueeze(-1) + torch.arange(3, device=device))
     ranks = (r * pool.unsqueeze(-1)).floor().long().clamp_min(0)
-    ranks = torch.minimum(ranks, (nvalid.cpu().long() - 1).clamp_min(0)[:, None, None]).to(valid.device)
+    ranks = torch.minimum(ranks, (nvalid.long() - 1).clamp_min(0)[:, None, None])
     return torch.gather(p.order, 1, ranks.view(B, -1)).view(B, n, 3)
 
 
 def hypotheses(p: Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2: float,
-               p3p_dtype: torch.dtype | None):
-    """P3P poses of the sampled triplets after the degeneracy tests: R (B, 4n, 3, 3), t (B, 4n, 3), ok (B, 4n)."""
+               p3p_dtype: torch.dtype | None, live: torch.Tensor | None = None):
+    """P3P poses of the sampled triplets after the degeneracy tests: R (B, 4n, 3, 3), t (B, 4n, 3), ok (B, 4n);
+    samples where ``live`` (B, n) is False are left out (not ok)."""
     B, n, _ = tri.shape
     u3 = gather_rows(p.u, tri)  # (B, n, 3, 2)
     X3 = gather_rows(p.X, tri)
@@ -71,7 +76,8 @@ def hypotheses(p: Problems, valid: torch.Tensor, tri: torch.Tensor, tau_t_px2: f
     e1, e2 = X3[..., 1, :] - X3[..., 0, :], X3[..., 2, :] - X3[..., 0, :]
     cr = _cross(e1, e2).norm(dim=-1)
     noncollinear = cr > 1e-3 * e1.norm(dim=-1) * e2.norm(dim=-1) + 1e-9
-    good = (v3 & distinct & (area2d >= max(tau_t_px2, 1e-6)) & noncollinear).view(-1)
+    good = v3 & distinct & (area2d >= max(tau_t_px2, 1e-6)) & noncollinear
+    good = (good if live is None else good & live).view(-1)
     # Only the samples that passed the tests go to P3P (about a quarter fail, mostly on the area).
     gi = good.nonzero().squeeze(1)
     sol = solve_p3p(y3.view(-1, 3, 3)[gi], X3.view(-1, 3, 3)[gi], compute_dtype=p3p_dtype)

@@ -205,6 +205,33 @@ def test_deterministic_for_seed():
     assert torch.equal(a.R_m2c, b.R_m2c) and torch.equal(a.t_m2c, b.t_m2c) and torch.equal(a.score, b.score)
 
 
+def test_a_problem_gives_the_same_result_in_any_batch():
+    """Alone, in a batch with others, in the reverse order with more padding: each problem's poses, scores and
+    iterations are the same (its own random stream, chunk ends of its own). Problems of 2-90 % outliers and one or
+    two instances, so that the adaptive budget ends at different counts."""
+    rng = np.random.default_rng(41)
+    probs = [make_problem(rng, n_inst=1 + i % 2, n_pix=80 + 40 * i, outlier_frac=f)
+             for i, f in enumerate([0.02, 0.6, 0.8, 0.9, 0.7])]
+    mi = torch.tensor([1 + i % 2 for i in range(len(probs))])
+    opts = {"extra_iterations": 1200}
+    (u, X, c, pix, K), v = _batch(probs, torch.float64, "cpu")
+    together = fit_poses(u, X, c, pix, K, mi, v, **opts)
+    rev = list(reversed(range(len(probs))))
+    (u, X, c, pix, K), v = _batch([probs[i] for i in rev], torch.float64, "cpu", pad_to=1200)
+    reverse = fit_poses(u, X, c, pix, K, mi[rev], v, **opts)
+    assert len(set(together.iterations[:, 0].tolist())) >= 3, together.iterations  # the budget ends differ
+    for i, p in enumerate(probs):
+        (u, X, c, pix, K), v = _batch([p], torch.float64, "cpu")
+        alone = fit_poses(u, X, c, pix, K, mi[i:i + 1], v, **opts)
+        k = int(mi[i])  # a batch has as many instance slots as its largest count
+        for other, row in ((together, i), (reverse, rev.index(i))):
+            assert torch.equal(other.found[row, :k], alone.found[0])
+            assert torch.equal(other.iterations[row, :k], alone.iterations[0])
+            assert torch.equal(other.num_inliers[row, :k], alone.num_inliers[0])
+            torch.testing.assert_close(other.R_m2c[row, :k], alone.R_m2c[0], atol=1e-7, rtol=0)
+            torch.testing.assert_close(other.t_m2c[row, :k], alone.t_m2c[0], atol=1e-5, rtol=0)
+
+
 def test_cache_blocks_do_not_change_results(monkeypatch):
     """Scoring in cache-sized blocks of problems (CPU) gives exactly what one pass over the batch gives."""
     from epos_lightning.fitting import kernels
