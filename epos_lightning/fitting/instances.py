@@ -14,6 +14,7 @@ import torch
 
 from epos_lightning.fitting.kernels import (
     Problems,
+    dense_rows,
     first_largest,
     gather_rows,
     in_blocks,
@@ -83,9 +84,8 @@ def search_instance(p: Problems, valid: torch.Tensor, opts: FitOptions,
                               live)
         # Drop the invalid slots (degenerate samples, missing P3P roots) before scoring. The hypotheses kept, and
         # the candidates below, stay in the order drawn, so that ties go the same way in any batch.
-        nh = max(int(ok.sum(1).max().item()), 1)
-        keep = first_largest(ok.to(torch.uint8), nh)
-        R, t, ok = gather_rows(R, keep), gather_rows(t, keep), torch.gather(ok, 1, keep)
+        keep, ok = dense_rows(ok)
+        R, t = gather_rows(R, keep), gather_rows(t, keep)
         # Pre-score on the fixed subset (plain soft-support sum), then the full quality for the best few.
         # Errors in units of tau (pixels and K's first two rows scaled once), so that the support is 1 - e2.
         # Subset entries no longer valid are moved far off the image, where their support is 0.

@@ -92,8 +92,7 @@ def in_blocks(fn, n: int, per_row: int, device: torch.device) -> torch.Tensor:
 
 def first_largest(x: torch.Tensor, k: int) -> torch.Tensor:
     """Indices of the k largest entries of each row of x, ties going to the lower index, in index order: the same
-    choice whatever else the batch holds (a plain topk breaks ties as its kernel happens to), at the cost of one
-    topk and a cumulative sum (a stable sort of the rows costs many times more).
+    choice whatever else the batch holds (a plain topk breaks ties as its kernel happens to).
 
     Shape: x (B, n), 1 <= k <= n -> (B, k) int64
     """

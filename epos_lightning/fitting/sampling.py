@@ -38,11 +38,10 @@ def subset_problems(p: Problems, idx: torch.Tensor, conf: torch.Tensor | None, v
 def sample_triplets(p: Problems, valid: torch.Tensor, start_iter: torch.Tensor, n: int, opts: FitOptions
                     ) -> torch.Tensor:
     """(B, n, 3) correspondence indices of each problem's iterations ``start_iter[b]`` ... ``start_iter[b] + n - 1``
-    (``start_iter`` (B,) int64): uniform over the
-    valid correspondences, or (``sampler="confidence_ordered"``) uniform over the top fraction of the confidence
-    order, the fraction growing linearly from ``ordered_start_fraction`` to 1 over ``ordered_growth_fraction``
-    of ``max_iterations`` (never fewer than 8 correspondences). The draws are those of each problem's stream
-    ``p.key`` at the iterations' counters."""
+    (``start_iter`` (B,) int64): uniform over the valid correspondences, or (``sampler="confidence_ordered"``)
+    uniform over the top fraction of the confidence order, the fraction growing linearly from
+    ``ordered_start_fraction`` to 1 over ``ordered_growth_fraction`` of ``max_iterations`` (never fewer than 8
+    correspondences). The draws are those of each problem's stream ``p.key`` at the iterations' counters."""
     B = valid.shape[0]
     device = valid.device
     nvalid = valid.sum(1).to(torch.float64)  # (B,)

@@ -36,7 +36,7 @@ def problem_keys(u: torch.Tensor, valid: torch.Tensor, seed: int) -> torch.Tenso
 
     Shape: u (B, N, 2) px, valid (B, N) bool -> (B,)
     """
-    q = (u.detach() * 16).round().long() & 0xFFFF
+    q = (u * 16).round().long() & 0xFFFF
     cells = hash32((q[..., 0] << 16) | q[..., 1])
     total = torch.where(valid, cells, torch.zeros_like(cells)).sum(1) & MASK32
     s = hash32(torch.tensor(int(seed), dtype=torch.long, device=u.device))
