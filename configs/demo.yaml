@@ -19,7 +19,10 @@
 # against 43 %). n = 64 fragments, the paper's: in the fragment ablation of b529e16 (20 minutes each, decayed by time) n
 # = 64 gave AR 30.2 against 18.6 for n = 16 (both over four fitter seeds), 13.3 against 10.0 % correct correspondences;
 # the fresh-clone demo with n = 64 (2ec11ca) AR 25.1 against 17.9 with n = 16 (b529e16); the ablation at output stride
-# 32 (afff0cd) 36.2 against 24.6.
+# 32 (afff0cd) 36.2 against 24.6. The layers outside the backbone (ASPP, decoder, heads), which start from random
+# weights, learn at 3x the ImageNet backbone's rate (model.head_lr_scale): at 20 minutes three pairs of trainings
+# (training seeds 0, 1, 2) gave AR 30.7 against 24.6, 31.0 against 31.0 and 32.5 against 25.7 over four fitter seeds
+# each (README, 2026-12-25).
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -54,6 +57,7 @@ model:
   output_stride: 32
   freeze_bn: false
   decay_by_time: true
+  head_lr_scale: 3
   optimizer:
     class_path: torch.optim.Adam
     init_args: {lr: 0.001}
