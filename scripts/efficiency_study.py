@@ -46,6 +46,7 @@ VARIANTS: dict[str, list[str]] = {
     "lr 2e-3": ["--model.optimizer.lr", "0.002"],
     "lr 3e-3": ["--model.optimizer.lr", "0.003"],
     "one learning rate (the demo before 2026-12-25)": ["--model.head_lr_scale", "1"],
+    "head lr x10": ["--model.head_lr_scale", "10"],
     "batch 8": ["--data.batch_size", "8"],
     "batch 2": ["--data.batch_size", "2"],
     "warm-up 100": ["--model.warmup_steps", "100"],
