@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from epos_lightning.fitting import FitOptions, compact_pixel_ids, fit_poses, pose_quality
+from epos_lightning.fitting.kernels import first_largest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "geometry"))
 from pnp_helpers import K_VGA, project, random_pose  # noqa: E402
@@ -230,6 +231,16 @@ def test_a_problem_gives_the_same_result_in_any_batch():
             assert torch.equal(other.num_inliers[row, :k], alone.num_inliers[0])
             torch.testing.assert_close(other.R_m2c[row, :k], alone.R_m2c[0], atol=1e-7, rtol=0)
             torch.testing.assert_close(other.t_m2c[row, :k], alone.t_m2c[0], atol=1e-5, rtol=0)
+
+
+def test_first_largest_breaks_ties_by_the_lower_index():
+    """Against numpy's stable sort: the k largest of rows full of ties (and of distinct values), in index order."""
+    rng = np.random.default_rng(3)
+    for x in (rng.integers(0, 4, size=(6, 40)).astype(np.float32), rng.random((6, 40)).astype(np.float32),
+              rng.integers(0, 2, size=(6, 40)).astype(np.uint8)):
+        for k in (1, 7, 40):
+            want = np.sort(np.argsort(-x.astype(np.float64), axis=1, kind="stable")[:, :k], axis=1)
+            assert np.array_equal(first_largest(torch.from_numpy(x), k).numpy(), want)
 
 
 def test_cache_blocks_do_not_change_results(monkeypatch):

@@ -51,14 +51,3 @@ def test_problem_keys_follow_the_points_and_the_seed_only():
     two = problem_keys(torch.cat([u, moved]), torch.ones(2, 300, dtype=torch.bool), seed=0)
     assert two.shape == (2,) and torch.equal(two[:1], k)
 
-
-def test_first_largest_breaks_ties_by_the_lower_index():
-    """Against numpy's stable sort: the k largest of rows full of ties (and of distinct values), in index order."""
-    from epos_lightning.fitting.kernels import first_largest
-
-    rng = np.random.default_rng(3)
-    for x in (rng.integers(0, 4, size=(6, 40)).astype(np.float32), rng.random((6, 40)).astype(np.float32),
-              rng.integers(0, 2, size=(6, 40)).astype(np.uint8)):
-        for k in (1, 7, 40):
-            want = np.sort(np.argsort(-x.astype(np.float64), axis=1, kind="stable")[:, :k], axis=1)
-            assert np.array_equal(first_largest(torch.from_numpy(x), k).numpy(), want)
