@@ -22,7 +22,8 @@
 # 32 (afff0cd) 36.2 against 24.6. The layers outside the backbone (ASPP, decoder, heads), which start from random
 # weights, learn at 3x the ImageNet backbone's rate (model.head_lr_scale): at 20 minutes three pairs of trainings
 # (training seeds 0, 1, 2) gave AR 30.7 against 24.6, 31.0 against 31.0 and 32.5 against 25.7 over four fitter seeds
-# each (README, 2026-12-25).
+# each (README, 2026-12-25); its learning curve falls behind one rate from 16,000 images on, so for longer training
+# --model.head_lr_scale 1 as well.
 seed_everything: 0
 trainer:
   accelerator: cpu
